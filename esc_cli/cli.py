@@ -1,0 +1,138 @@
+"""The Typer app: argument handling only; each stage lives in its own module."""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from esc_cli.artifacts import EscError, open_artifact
+from esc_cli.console import console, report, summary_table
+
+app = typer.Typer(
+    help="esc: pre-train an embodied set on MiniGrid and reuse it to learn new tasks.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+Out = Annotated[
+    Path | None,
+    typer.Option(help="Artifact directory to write (default: artifacts/<kind>/<id[:12]>)."),
+]
+Force = Annotated[bool, typer.Option(help="Redo the stage even if --out holds this artifact.")]
+Json = Annotated[bool, typer.Option("--json", help="Print the manifest as JSON on stdout.")]
+Device = Annotated[str, typer.Option(help="Torch device: cpu, or cuda when present.")]
+
+
+def user_errors(fn):
+    """Turn an EscError into one red line on stderr and exit code 2, no traceback."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except EscError as err:
+            console.print(f"[red]error:[/red] {err}", highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def not_built(stage: str) -> None:
+    console.print(f"[red]error:[/red] esc {stage} is not built yet (see the open issues)")
+    raise typer.Exit(2)
+
+
+@app.command()
+@user_errors
+def info(
+    path: Annotated[Path, typer.Argument(help="An artifact directory.")],
+    as_json: Json = False,
+) -> None:
+    """Show an artifact's manifest: kind, id, config, inputs, metrics, sizes."""
+    artifact = open_artifact(path)
+    if as_json:
+        sys.stdout.write(json.dumps(artifact.manifest, indent=2, default=str) + "\n")
+    else:
+        console.print(summary_table(artifact))
+
+
+@app.command()
+@user_errors
+def collect(
+    domains: Annotated[int, typer.Option(help="Use the first N of the 150 domains.")] = 150,
+    samples_per_domain: Annotated[int, typer.Option(help="Samples collected per domain.")] = (
+        1_000_000
+    ),
+    episode_length: Annotated[int, typer.Option(help="Steps per episode before reset.")] = 100,
+    seed: Annotated[int, typer.Option(help="Seed of the layouts, placements and policy.")] = 0,
+    workers: Annotated[int, typer.Option(help="Worker processes (default: all cores).")] = 0,
+    out: Out = None,
+    force: Force = False,
+    as_json: Json = False,
+) -> None:
+    """Collect reward-free uniform-random experience in the pre-training domains."""
+    from esc_cli import collect as stage
+
+    config = stage.CollectConfig(
+        domains=domains,
+        samples_per_domain=samples_per_domain,
+        episode_length=episode_length,
+        seed=seed,
+    )
+    artifact, skipped = stage.collect(
+        config, workers=workers or os.cpu_count() or 1, out=out, force=force, quiet=as_json
+    )
+    report(artifact, as_json, skipped)
+
+
+@app.command("train-vae")
+@user_errors
+def train_vae() -> None:
+    """Train the VAE that maps a view x to features phi (Sec. 3.1)."""
+    not_built("train-vae")
+
+
+@app.command("train-sf")
+@user_errors
+def train_sf() -> None:
+    """Train domain-invariant successor features psi(x, a) (Sec. 3.2, App. A)."""
+    not_built("train-sf")
+
+
+@app.command("build-set")
+@user_errors
+def build_set() -> None:
+    """Cluster successor features into the embodied set of prototypes (Algorithm 1)."""
+    not_built("build-set")
+
+
+@app.command()
+@user_errors
+def finetune() -> None:
+    """Train downstream agents: dqn-embodied (Algorithm 2) and the baselines."""
+    not_built("finetune")
+
+
+@app.command("eval")
+@user_errors
+def eval_() -> None:
+    """Compare runs of one task: curves with bootstrap bands and a summary table."""
+    not_built("eval")
+
+
+@app.command()
+@user_errors
+def pipeline() -> None:
+    """Run the whole chain, collect to eval, reusing finished stages."""
+    not_built("pipeline")
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,236 @@
+"""`esc collect`: reward-free, uniform-random experience in the pre-training domains.
+
+Each domain is one task for a worker process. A worker steps its domain's env with a
+uniform random policy over the 6 actions, episodes of fixed length resetting within the
+domain, and sends blocks of samples to the main process, which writes them into the zarr
+store at the domain's rows. Memory stays bounded (a few blocks in flight, whatever
+``--samples-per-domain``). Every domain has its own seeds, so the arrays are the same
+byte for byte whatever ``--workers``. Finished domains are listed in the partial
+directory, so the same command after an interrupt resumes with the unfinished ones.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import queue as queue_lib
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec, BloscShuffle
+
+from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, dir_bytes
+from esc_cli.console import progress
+from esc_cli.domains import N_ACTIONS, N_DOMAINS, VIEW, DomainEnv, make_domains
+
+BLOCK = 8192  # samples a worker sends at a time (~2.4 MB of views)
+CHUNK = 16384  # rows per zarr chunk
+DONE_FILE = "domains_done.json"
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    domains: int = N_DOMAINS
+    samples_per_domain: int = 1_000_000
+    episode_length: int = 100
+    seed: int = 0
+
+    def validate(self) -> None:
+        if not 1 <= self.domains <= N_DOMAINS:
+            raise EscError(f"--domains {self.domains}: must be 1 to {N_DOMAINS}")
+        if self.samples_per_domain < 1:
+            raise EscError(f"--samples-per-domain {self.samples_per_domain}: must be at least 1")
+        if self.episode_length < 1:
+            raise EscError(f"--episode-length {self.episode_length}: must be at least 1")
+        if self.seed < 0:
+            raise EscError(f"--seed {self.seed}: must be 0 or more")
+
+    @property
+    def samples(self) -> int:
+        return self.domains * self.samples_per_domain
+
+
+# name -> (per-sample shape, dtype) of every array in data.zarr
+ARRAYS: dict[str, tuple[tuple[int, ...], str]] = {
+    "obs": ((VIEW, VIEW, 3), "uint8"),
+    "next_obs": ((VIEW, VIEW, 3), "uint8"),
+    "action": ((), "uint8"),
+    "domain": ((), "int16"),
+    "episode": ((), "int32"),
+    "step": ((), "int32"),
+    "terminated": ((), "bool"),
+    "truncated": ((), "bool"),
+}
+
+
+def domain_samples(spec: dict, config: CollectConfig, block: int = BLOCK):
+    """Yield (start, arrays) blocks of one domain's samples, in episode order."""
+    seeds = np.random.SeedSequence([config.seed, 3, spec["domain"]]).generate_state(2)
+    env = DomainEnv(spec, max_steps=config.episode_length)
+    actions_rng = np.random.default_rng(seeds[1])
+    obs, _ = env.reset(seed=int(seeds[0]))
+    image = obs["image"]
+    episode, step = 0, 0
+    total = config.samples_per_domain
+    for start in range(0, total, block):
+        n = min(block, total - start)
+        out = {name: np.empty((n, *shape), dtype) for name, (shape, dtype) in ARRAYS.items()}
+        actions = actions_rng.integers(0, N_ACTIONS, size=n)
+        out["action"][:] = actions
+        out["domain"][:] = spec["domain"]
+        for t in range(n):
+            out["obs"][t] = image
+            out["episode"][t] = episode
+            out["step"][t] = step
+            obs, _, terminated, truncated, _ = env.step(int(actions[t]))
+            image = obs["image"]
+            out["next_obs"][t] = image
+            out["terminated"][t] = terminated
+            out["truncated"][t] = truncated
+            step += 1
+            if terminated or truncated:
+                obs, _ = env.reset()
+                image = obs["image"]
+                episode, step = episode + 1, 0
+        yield start, out
+
+
+def _worker(specs: list[dict], config: CollectConfig, tasks, results) -> None:
+    while (d := tasks.get()) is not None:
+        for start, block in domain_samples(specs[d], config):
+            results.put((d, start, block))
+        results.put((d, None, None))
+
+
+def _create_store(path: Path, config: CollectConfig, specs: list[dict]) -> zarr.Group:
+    group = zarr.open_group(str(path), mode="w", zarr_format=3)
+    n = config.samples
+    for name, (shape, dtype) in ARRAYS.items():
+        group.create_array(
+            name,
+            shape=(n, *shape),
+            chunks=(min(CHUNK, n), *shape),
+            dtype=dtype,
+            compressors=[BloscCodec(cname="zstd", clevel=3, shuffle=BloscShuffle.shuffle)],
+            fill_value=0,
+        )
+    group.attrs.update(
+        {"samples_per_domain": config.samples_per_domain, "n_domains": config.domains,
+         "episode_length": config.episode_length, "domains": specs}
+    )
+    return group
+
+
+def _read_done(partial: Path) -> set[int]:
+    try:
+        return set(json.loads((partial / DONE_FILE).read_text()))
+    except (OSError, json.JSONDecodeError):
+        return set()
+
+
+def _write_done(partial: Path, done: set[int]) -> None:
+    tmp = partial / (DONE_FILE + ".tmp")
+    tmp.write_text(json.dumps(sorted(done)))
+    os.replace(tmp, partial / DONE_FILE)
+
+
+def collect(
+    config: CollectConfig,
+    workers: int = 1,
+    out: Path | None = None,
+    force: bool = False,
+    quiet: bool = False,
+) -> tuple[Artifact, bool]:
+    """Run the stage; returns the artifact and whether it already existed (skipped)."""
+    config.validate()
+    if workers < 1:
+        raise EscError(f"--workers {workers}: must be at least 1")
+    writer = ArtifactWriter("dataset", asdict(config), out=out, force=force,
+                            runtime={"workers": workers})
+    existing = writer.existing()
+    if existing is not None:
+        return existing, True
+    specs = make_domains(config.seed, config.domains)
+    resuming = writer.resumable() and not force
+    partial = writer.begin()
+    store_path = partial / "data.zarr"
+    done = _read_done(partial) if resuming and store_path.exists() else set()
+    group = zarr.open_group(str(store_path), mode="r+") if done else _create_store(
+        store_path, config, specs
+    )
+    todo = [d for d in range(config.domains) if d not in done]
+    S = config.samples_per_domain
+    arrays = {name: group[name] for name in ARRAYS}
+
+    def write(d: int, start: int, block: dict) -> None:
+        rows = slice(d * S + start, d * S + start + len(block["action"]))
+        for name, values in block.items():
+            arrays[name][rows] = values
+
+    t0 = time.perf_counter()
+    with progress(quiet) as bar:
+        task = bar.add_task("collect", total=len(todo) * S, status=f"{len(done)} domains resumed")
+        if workers == 1 or len(todo) <= 1:
+            for d in todo:
+                for start, block in domain_samples(specs[d], config):
+                    write(d, start, block)
+                    bar.advance(task, len(block["action"]))
+                done.add(d)
+                _write_done(partial, done)
+        else:
+            _run_pool(specs, config, todo, min(workers, len(todo)), write, done, partial,
+                      lambda n: bar.advance(task, n))
+    seconds = time.perf_counter() - t0
+    collected = len(todo) * S
+    stored = dir_bytes(store_path)
+    writer.metrics = {
+        "samples": config.samples,
+        "samples_collected_this_run": collected,
+        "seconds": round(seconds, 3),
+        "samples_per_s": round(collected / seconds, 1) if seconds > 0 else None,
+        "stored_bytes": stored,
+        "bytes_per_sample": round(stored / config.samples, 3),
+        "domains_resumed": config.domains - len(todo),
+    }
+    writer.shapes = {name: [config.samples, *shape] for name, (shape, _) in ARRAYS.items()}
+    writer.dtypes = {name: dtype for name, (_, dtype) in ARRAYS.items()}
+    writer.extra = {"domains": specs}
+    (partial / DONE_FILE).unlink(missing_ok=True)
+    return writer.commit(), False
+
+
+def _run_pool(specs, config, todo, workers, write, done, partial, advance) -> None:
+    ctx = mp.get_context("fork")
+    tasks = ctx.Queue()
+    for d in [*todo, *[None] * workers]:  # one stop sign per worker
+        tasks.put(d)
+    results = ctx.Queue(maxsize=4 * workers)
+    procs = [ctx.Process(target=_worker, args=(specs, config, tasks, results), daemon=True)
+             for _ in range(workers)]
+    for p in procs:
+        p.start()
+    remaining = set(todo)
+    try:
+        while remaining:
+            try:
+                d, start, block = results.get(timeout=5)
+            except queue_lib.Empty:
+                if not any(p.is_alive() for p in procs):
+                    raise EscError("collect: a worker process died; rerun to resume") from None
+                continue
+            if start is None:
+                remaining.discard(d)
+                done.add(d)
+                _write_done(partial, done)
+            else:
+                write(d, start, block)
+                advance(len(block["action"]))
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+            p.join()
