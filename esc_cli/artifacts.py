@@ -212,7 +212,9 @@ class ArtifactWriter:
         while not probe_at.exists():
             probe_at = probe_at.parent
         if not probe_at.is_dir():
-            raise EscError(f"{self.out}: {probe_at} is a file, not a directory; choose another --out")
+            raise EscError(
+                f"{self.out}: {probe_at} is a file, not a directory; choose another --out"
+            )
         try:
             parent.mkdir(parents=True, exist_ok=True)
             with tempfile.TemporaryFile(dir=parent):

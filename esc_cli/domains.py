@@ -220,7 +220,8 @@ class DomainEnv(MiniGridEnv):
         else:
             self._encode_cell(*self.front_pos)
         top_x, top_y, _, _ = self.get_view_exts()
-        window = (slice(top_x + _PAD, top_x + _PAD + VIEW), slice(top_y + _PAD, top_y + _PAD + VIEW))
+        x0, y0 = top_x + _PAD, top_y + _PAD
+        window = (slice(x0, x0 + VIEW), slice(y0, y0 + VIEW))
         turns = -(self.agent_dir + 1)  # MiniGrid rotates left agent_dir + 1 times
         image = np.rot90(self._enc[window], turns, axes=(0, 1))  # (7, 7, 3)
         see = np.rot90(self._see[window], turns, axes=(0, 1))  # (7, 7)

@@ -1,0 +1,3 @@
+from esc_cli.cli import main
+
+main()
