@@ -122,9 +122,39 @@ def finetune() -> None:
 
 @app.command("eval")
 @user_errors
-def eval_() -> None:
+def eval_(
+    runs: Annotated[
+        list[Path] | None,
+        typer.Argument(help="Run artifacts of one task, any methods.", show_default=False),
+    ] = None,
+    runs_follow: Annotated[
+        bool,
+        typer.Option("--runs", help="Marks the run list, as in: esc eval --runs R1 R2 ... "
+                     "(optional; the runs may also be given without it)."),
+    ] = False,
+    threshold: Annotated[
+        float, typer.Option(help="Success rate whose first crossing is steps_to_threshold.")
+    ] = 0.5,
+    bootstrap_samples: Annotated[
+        int, typer.Option(help="Bootstrap resamples of the seeds (B).")
+    ] = 2000,
+    seed: Annotated[int, typer.Option(help="Seed of the bootstrap resampling.")] = 0,
+    out: Out = None,
+    force: Force = False,
+    as_json: Json = False,
+) -> None:
     """Compare runs of one task: curves with bootstrap bands and a summary table."""
-    not_built("eval")
+    from esc_cli import report as stage
+
+    config = stage.EvalConfig(
+        threshold=threshold, bootstrap_samples=bootstrap_samples, seed=seed
+    )
+    artifact, skipped = stage.evaluate(config, list(runs or []), out=out, force=force)
+    report(artifact, as_json, skipped)
+    if not as_json:
+        summary = stage.read_summary(artifact)
+        console.print(stage.summary_markdown(summary), markup=False, highlight=False,
+                      soft_wrap=True)
 
 
 @app.command()
