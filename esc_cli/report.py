@@ -32,6 +32,10 @@ CONFIDENCE = 0.95  # two-sided percentile interval
 RUN_COLUMNS = ("seed", "step", "success_rate", "mean_return")
 CURVE_COLUMNS = ("method", "step", "mean", "ci_low", "ci_high", "seeds")
 FILES = ("curves.png", "curves.csv", "summary.json", "summary.md")
+# Run config keys that define the task: runs must agree on every one of them that is present
+# (the task's name, or its resolved spec as a dict, and the task's size options).
+TASK_KEYS = ("task", "task_params", "size", "room_size", "boxes", "max_steps",
+             "max_episode_steps")
 
 
 @dataclass(frozen=True)
@@ -107,6 +111,20 @@ def _pooling_key(run: Artifact) -> str:
     return json.dumps({"config": config, "inputs": inputs}, sort_keys=True, default=str)
 
 
+def task_name(config: dict) -> str:
+    task = config["task"]
+    return task if isinstance(task, str) else str(task.get("name", task))
+
+
+def task_description(config: dict) -> str:
+    """The task's name and its size options as given in the run config, for messages."""
+    options = [f"{k}={config[k]}" for k in TASK_KEYS[1:] if k in config]
+    task = config["task"]
+    if isinstance(task, dict):
+        options = [f"{k}={v}" for k, v in sorted(task.items()) if k != "name"] + options
+    return " ".join([task_name(config), *options])
+
+
 def method_sort_key(method: str) -> tuple[int, str]:
     rank = METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER)
     return rank, method
@@ -124,14 +142,16 @@ def load_runs(paths: list[Path]) -> tuple[str, dict[str, MethodCurves]]:
             raise EscError(f"{path}: is the same run ({run.id[:12]}) as {seen[run.id]}; "
                            "pass each run once")
         seen[run.id] = path
-        for key in ("method", "task"):
-            if not isinstance(run.config.get(key), str):
-                raise EscError(f"{path}: the run's config has no '{key}'; the artifact is damaged")
+        if not isinstance(run.config.get("method"), str):
+            raise EscError(f"{path}: the run's config has no 'method'; the artifact is damaged")
+        if not isinstance(run.config.get("task"), str | dict):
+            raise EscError(f"{path}: the run's config has no 'task'; the artifact is damaged")
         runs.append(run)
-    tasks = sorted({run.config["task"] for run in runs})
+    tasks = sorted({task_description(run.config) for run in runs})
     if len(tasks) > 1:
         by_task = "; ".join(
-            f"{t}: {', '.join(str(r.path) for r in runs if r.config['task'] == t)}" for t in tasks
+            f"{t}: {', '.join(str(r.path) for r in runs if task_description(r.config) == t)}"
+            for t in tasks
         )
         raise EscError(f"the runs are of {len(tasks)} different tasks ({by_task}); "
                        "eval compares the runs of one task")
@@ -157,7 +177,8 @@ def load_runs(paths: list[Path]) -> tuple[str, dict[str, MethodCurves]]:
         pooled.runs.append(run)
         pooled.seeds = np.concatenate([pooled.seeds, seeds])
         pooled.success = np.concatenate([pooled.success, success])
-    return tasks[0], {m: methods[m] for m in sorted(methods, key=method_sort_key)}
+    task = task_name(runs[0].config)
+    return task, {m: methods[m] for m in sorted(methods, key=method_sort_key)}
 
 
 # -- statistics ----------------------------------------------------------------------------

@@ -226,6 +226,34 @@ def test_runs_of_different_tasks_are_refused(tmp_path, runs):
                    "the runs are of 2 different tasks", tmp_path, out)
 
 
+def test_runs_of_one_task_with_other_sizes_are_refused(tmp_path, runs):
+    root = tmp_path / "runs"
+    small = make_run(root, "dqn", [[0, 0, 0, 1]] * 2, name="s", extra_config={"boxes": 1})
+    large = make_run(root, "er", [[0, 0, 0, 1]] * 2, name="l", extra_config={"boxes": 2})
+    out = tmp_path / "r"
+    assert_refused(invoke_eval(small.path, large.path, "--out", out),
+                   "(put-near boxes=1: ", tmp_path, out)
+    spec = {"name": "put-near", "size": 6, "boxes": 1}
+    a = make_run(root, "dqn", [[0, 0, 0, 1]] * 2, name="a", extra_config={"task": spec})
+    b = make_run(root, "er", [[0, 0, 0, 1]] * 2, name="b",
+                 extra_config={"task": {**spec, "size": 8}})
+    assert_refused(invoke_eval(a.path, b.path, "--out", out),
+                   "put-near boxes=1 size=6: ", tmp_path, out)
+    same = make_run(root, "er", [[0, 0, 0, 1]] * 2, name="c", extra_config={"task": spec})
+    result = invoke_eval(a.path, same.path, "--out", out)  # a resolved spec as the task
+    assert result.exit_code == 0, result.output
+    assert json.loads((out / "summary.json").read_text())["task"] == "put-near"
+
+
+def test_methods_ending_at_other_steps_get_a_note(tmp_path, runs):
+    short = make_run(tmp_path / "runs", "dqn", [[0, 0.5]] * 2, name="short", steps=[5, 10])
+    out = tmp_path / "r"
+    result = invoke_eval(runs["dqn-embodied"].path, short.path, "--out", out)
+    assert result.exit_code == 0, result.output
+    assert "end at different steps (dqn-embodied 40,000, dqn 10)" in (
+        out / "summary.md").read_text()
+
+
 def test_overlapping_seeds_and_other_configs_are_not_pooled(tmp_path, runs):
     root = tmp_path / "runs"
     overlap = make_run(root, "dqn", [[0, 0, 0, 1]] * 2, first_seed=2)  # seeds 2, 3 vs 0..2
