@@ -358,12 +358,13 @@ def plot_curves(path: Path, task: str, methods: dict[str, MethodCurves], thresho
     from matplotlib.ticker import EngFormatter
 
     colours = plt.get_cmap("tab10").colors
-    fig, ax = plt.subplots(figsize=(8, 5), dpi=120)
+    fig, ax = plt.subplots(figsize=(8, 5.5), dpi=120, layout="constrained")
     for method, curves in methods.items():
         rank = method_sort_key(method)[0]
         colour = colours[rank % len(colours)] if rank < len(METHOD_ORDER) else None
         st = curves.stats
-        (line,) = ax.plot(curves.steps, st["mean"], marker="o", markersize=3,
+        marker = "o" if len(curves.steps) <= 30 else None  # dots only where they can be told apart
+        (line,) = ax.plot(curves.steps, st["mean"], marker=marker, markersize=3,
                           linewidth=2.2 if method == METHOD else 1.5, color=colour,
                           label=f"{method} ({len(curves.seeds)} seeds)")
         ax.fill_between(curves.steps, st["ci_low"], st["ci_high"], color=line.get_color(),
@@ -380,8 +381,8 @@ def plot_curves(path: Path, task: str, methods: dict[str, MethodCurves], thresho
     ax.set_ylim(-0.02, 1.02)
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))
     ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=9)
-    fig.tight_layout()
+    # below the axes, so it never hides a curve
+    fig.legend(loc="outside lower center", ncol=3, fontsize=9, frameon=False)
     fig.savefig(path, metadata={"Software": None})
     plt.close(fig)
 
