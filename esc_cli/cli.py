@@ -94,16 +94,73 @@ def collect(
 
 @app.command("train-vae")
 @user_errors
-def train_vae() -> None:
+def train_vae(
+    dataset: Annotated[Path, typer.Option(help="A dataset artifact (esc collect).")],
+    latent_dim: Annotated[int, typer.Option(help="Size d of the latent phi.")] = 32,
+    steps: Annotated[int, typer.Option(help="Gradient steps.")] = 3000,
+    batch_size: Annotated[int, typer.Option(help="Samples per mini-batch.")] = 256,
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
+    beta: Annotated[float, typer.Option(help="Weight of the KL term (1 = ELBO).")] = 1.0,
+    hidden: Annotated[int, typer.Option(help="Width of the MLP layers.")] = 256,
+    holdout: Annotated[float, typer.Option(help="Held-out fraction of each domain.")] = 0.1,
+    seed: Annotated[int, typer.Option(help="Seed of init, batches and sampling.")] = 0,
+    device: Device = "cpu",
+    checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 500,
+    resume: Annotated[bool, typer.Option(help="Continue an interrupted run.")] = False,
+    threads: Annotated[int, typer.Option(help="Torch CPU threads (0: torch's default).")] = 0,
+    out: Out = None,
+    force: Force = False,
+    as_json: Json = False,
+) -> None:
     """Train the VAE that maps a view x to features phi (Sec. 3.1)."""
-    not_built("train-vae")
+    from esc_cli import vae as stage
+
+    config = stage.VAEConfig(latent_dim=latent_dim, hidden=hidden, steps=steps,
+                             batch_size=batch_size, lr=lr, beta=beta, seed=seed,
+                             holdout=holdout)
+    artifact, skipped = stage.train_vae(
+        config, dataset, out=out, device=device, checkpoint_every=checkpoint_every,
+        resume=resume, force=force, quiet=as_json, threads=threads,
+    )
+    report(artifact, as_json, skipped)
 
 
 @app.command("train-sf")
 @user_errors
-def train_sf() -> None:
+def train_sf(
+    dataset: Annotated[Path, typer.Option(help="A dataset artifact (esc collect).")],
+    vae: Annotated[Path, typer.Option(help="A vae artifact (esc train-vae): phi.")],
+    gamma: Annotated[float, typer.Option(help="Discount of the successor features.")] = 0.95,
+    lambda_u: Annotated[float, typer.Option(help="Weight of the adversarial domain term.")] = (
+        1.0
+    ),
+    lambda_l: Annotated[float, typer.Option(help="Weight of the JSD MI lower bound.")] = 1.0,
+    steps: Annotated[int, typer.Option(help="Gradient steps.")] = 3000,
+    batch_size: Annotated[int, typer.Option(help="Samples per mini-batch.")] = 256,
+    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 3e-4,
+    tau: Annotated[float, typer.Option(help="Polyak rate of the target network.")] = 0.01,
+    hidden: Annotated[int, typer.Option(help="Width of the psi MLP layers.")] = 256,
+    holdout: Annotated[float, typer.Option(help="Held-out fraction of each domain.")] = 0.1,
+    seed: Annotated[int, typer.Option(help="Seed of init, batches and shuffles.")] = 0,
+    device: Device = "cpu",
+    checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 500,
+    resume: Annotated[bool, typer.Option(help="Continue an interrupted run.")] = False,
+    threads: Annotated[int, typer.Option(help="Torch CPU threads (0: torch's default).")] = 0,
+    out: Out = None,
+    force: Force = False,
+    as_json: Json = False,
+) -> None:
     """Train domain-invariant successor features psi(x, a) (Sec. 3.2, App. A)."""
-    not_built("train-sf")
+    from esc_cli import sf as stage
+
+    config = stage.SFConfig(gamma=gamma, lambda_u=lambda_u, lambda_l=lambda_l, steps=steps,
+                            batch_size=batch_size, lr=lr, tau=tau, hidden=hidden,
+                            holdout=holdout, seed=seed)
+    artifact, skipped = stage.train_sf(
+        config, dataset, vae, out=out, device=device, checkpoint_every=checkpoint_every,
+        resume=resume, force=force, quiet=as_json, threads=threads,
+    )
+    report(artifact, as_json, skipped)
 
 
 @app.command("build-set")
