@@ -55,6 +55,7 @@ from esc_cli.vae import (
     save_checkpoint,
     set_rng_state,
     to_tensor,
+    torch_threads,
 )
 
 MODEL_FILE = "model.safetensors"
@@ -263,6 +264,14 @@ def train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path |
     """Run the stage; returns the artifact and whether it already existed (skipped)."""
     config.validate()
     check_runtime(checkpoint_every, threads)
+    with torch_threads(threads):
+        return _train_sf(config, dataset, vae, out, device, checkpoint_every, resume, force,
+                         quiet)
+
+
+def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path | None,
+              device: str, checkpoint_every: int, resume: bool, force: bool, quiet: bool
+              ) -> tuple[Artifact, bool]:
     dev = resolve_device(device)
     ds = open_artifact(dataset, kind="dataset")
     vae_artifact = open_artifact(vae, kind="vae")
@@ -342,7 +351,7 @@ def train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path |
     trained = (step - resumed_from) * config.batch_size
     last = history[-100:]
     writer.metrics = {
-        **{k: round(v, 5) for k, v in metrics.items()},
+        **{k: v if k == "chance" else round(v, 5) for k, v in metrics.items()},
         **({f"train_{k}_last": round(float(np.mean([h[k] for h in last])), 5)
             for k in last[0]} if last else {}),
         "heldout_samples": len(held["obs"]),

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -66,13 +67,23 @@ def resolve_device(device: str) -> torch.device:
 
 
 def check_runtime(checkpoint_every: int, threads: int) -> None:
-    """Validate the options that do not change the result; apply ``threads``."""
+    """Validate the options that do not change the result."""
     if checkpoint_every < 1:
         raise EscError(f"--checkpoint-every {checkpoint_every}: must be at least 1")
     if threads < 0:
         raise EscError(f"--threads {threads}: must be 0 (torch's default) or more")
+
+
+@contextmanager
+def torch_threads(threads: int):
+    """Run with ``threads`` torch CPU threads (0: leave as is), restored afterwards."""
+    before = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def dataset_layout(dataset: Artifact, holdout: float) -> tuple[int, int, list, list]:
@@ -178,6 +189,13 @@ def train_vae(config: VAEConfig, dataset: Path | str, out: Path | None = None,
     """Run the stage; returns the artifact and whether it already existed (skipped)."""
     config.validate()
     check_runtime(checkpoint_every, threads)
+    with torch_threads(threads):
+        return _train_vae(config, dataset, out, device, checkpoint_every, resume, force, quiet)
+
+
+def _train_vae(config: VAEConfig, dataset: Path | str, out: Path | None, device: str,
+               checkpoint_every: int, resume: bool, force: bool, quiet: bool
+               ) -> tuple[Artifact, bool]:
     dev = resolve_device(device)
     ds = open_artifact(dataset, kind="dataset")
     group = open_dataset(ds)
