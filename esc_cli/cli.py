@@ -172,9 +172,51 @@ def build_set() -> None:
 
 @app.command()
 @user_errors
-def finetune() -> None:
+def finetune(
+    task: Annotated[str, typer.Option(
+        help="goal, pickup-grey-box, put-near, or a registered MiniGrid/BabyAI id.")],
+    method: Annotated[str, typer.Option(
+        help="dqn-embodied, dqn, er, dqn-vae or dqn-no-text.")],
+    set_: Annotated[Path | None, typer.Option(
+        "--set", help="A set artifact (esc build-set); needed by dqn-embodied, er, dqn-vae.")]
+    = None,
+    seeds: Annotated[int, typer.Option(help="Independent runs, trained side by side.")] = 1,
+    steps: Annotated[int, typer.Option(help="Env steps per seed.")] = 150_000,
+    eval_every: Annotated[int, typer.Option(help="Env steps between greedy evaluations.")] = (
+        10_000),
+    eval_episodes: Annotated[int, typer.Option(help="Episodes per evaluation and seed.")] = 50,
+    seed: Annotated[int, typer.Option(help="First seed: runs use seed ... seed+seeds-1.")] = 0,
+    room_size: Annotated[int | None, typer.Option(
+        help="Grid size with walls, for goal / pickup-grey-box / put-near (default 8/6/6).")]
+    = None,
+    boxes: Annotated[int | None, typer.Option(help="put-near: coloured boxes (default 1).")]
+    = None,
+    max_episode_steps: Annotated[int | None, typer.Option(
+        help="Built-in tasks: steps per episode (default 100).")] = None,
+    hp: Annotated[list[str] | None, typer.Option(
+        help="Override a hyperparameter, NAME=VALUE (repeatable; see the README).")] = None,
+    threads: Annotated[int, typer.Option(help="Torch threads (small nets: 1 is fastest).")] = 1,
+    out: Out = None,
+    force: Force = False,
+    as_json: Json = False,
+) -> None:
     """Train downstream agents: dqn-embodied (Algorithm 2) and the baselines."""
-    not_built("finetune")
+    from esc_cli import finetune as stage
+
+    overrides = {}
+    for item in hp or []:
+        name, sep, value = item.partition("=")
+        if not sep or not name:
+            raise EscError(f"--hp {item}: expected NAME=VALUE, e.g. --hp learning_rate=1e-3")
+        overrides[name.strip()] = value.strip()
+    config = stage.FinetuneConfig(
+        task=task, method=method, seeds=seeds, steps=steps, eval_every=eval_every,
+        eval_episodes=eval_episodes, seed=seed, room_size=room_size, boxes=boxes,
+        max_episode_steps=max_episode_steps, hyper=overrides,
+    )
+    artifact, skipped = stage.finetune(config, set_, out=out, force=force, quiet=as_json,
+                                       threads=threads)
+    report(artifact, as_json, skipped)
 
 
 @app.command("eval")

@@ -1,0 +1,691 @@
+"""`esc finetune`: downstream DQN runs, many seeds side by side (Sec. 3.3, Sec. 5, App. A.2).
+
+Methods (``--method``): ``dqn-embodied`` (Algorithm 2), ``dqn`` on [x, z], ``er`` (DQN whose
+replay also holds the whole pre-training dataset), ``dqn-vae`` (DQN on [phi_VAE(x), z],
+VAE frozen) and ``dqn-no-text`` (DQN on x alone).
+
+N seeds train in one process, CleanRL-style, as one loop over a vector of N envs: one
+forward picks every seed's action, one batched update trains every seed's networks
+(:mod:`esc_cli.qnets`), replay buffers are (N, capacity) tensors. Each seed keeps its own
+weights, buffer, exploration and env seeds, so its curve is the same alone or among others.
+
+Views are stored once in a shared :class:`ViewTable` (distinct 7x7x3 views -> row id) and
+buffers hold row ids. Frozen per-view features (phi_VAE(x), and the 6 nearest prototypes
+Pi(x, a) of dqn-embodied) are computed once per distinct view, in fixed blocks of 64 rows,
+so a value never depends on which other views were new at the same step; likewise each
+distinct text is embedded once (:class:`esc_cli.text.TextTable`).
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import save_file
+
+from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
+from esc_cli.console import progress
+from esc_cli.domains import N_ACTIONS, VIEW
+from esc_cli.qnets import BatchedMLP, per_seed_mse
+from esc_cli.tasks import TaskEnv, TaskSpec, resolve_task, status_from_view
+from esc_cli.text import TEXT_DIM, TextTable
+
+METHODS = ("dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text")
+NEEDS_SET = ("dqn-embodied", "er", "dqn-vae")
+CURVE_COLUMNS = ("seed", "step", "success_rate", "mean_return")
+FEATURE_BLOCK = 64  # rows per frozen-network call: fixed, so results never depend on batching
+
+
+# -- hyperparameters: one dataclass per method ----------------------------------------------
+@dataclass(frozen=True)
+class DQNHyper:
+    """``dqn``: DQN on [x, z] (DESIGN.md's measured setup: MLP 2x256, Adam 2.5e-4, ...)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    learning_rate: float = 2.5e-4
+    gamma: float = 0.99
+    buffer_size: int = 100_000
+    batch_size: int = 64
+    train_frequency: int = 2  # one update every 2 env steps
+    target_network_frequency: int = 1000  # env steps between hard target copies
+    start_e: float = 1.0
+    end_e: float = 0.05
+    exploration_fraction: float = 0.4  # of --steps (60k of 150k), epsilon decays linearly
+    learning_starts: int = 1000
+
+
+@dataclass(frozen=True)
+class DQNNoTextHyper(DQNHyper):
+    """``dqn-no-text``: the same DQN on x alone."""
+
+
+@dataclass(frozen=True)
+class ERHyper(DQNHyper):
+    """``er``: DQN sampling uniformly from its own transitions plus the whole dataset."""
+
+
+@dataclass(frozen=True)
+class DQNVAEHyper(DQNHyper):
+    """``dqn-vae``: DQN on [phi_VAE(x), z], the VAE frozen."""
+
+
+@dataclass(frozen=True)
+class EmbodiedHyper(DQNHyper):
+    """``dqn-embodied``: Q(x, z) plus V_proj(e) on the nearest prototype e = Pi(x, a)."""
+
+    v_hidden: tuple[int, ...] = (256, 256)
+    v_learning_rate: float = 2.5e-4
+
+
+HYPER = {"dqn-embodied": EmbodiedHyper, "dqn": DQNHyper, "er": ERHyper,
+         "dqn-vae": DQNVAEHyper, "dqn-no-text": DQNNoTextHyper}
+
+
+def make_hyper(method: str, overrides: dict | None = None):
+    """The method's hyperparameters with ``overrides`` (name -> value or string) applied."""
+    cls = HYPER[method]
+    hyper = cls()
+    for name, value in (overrides or {}).items():
+        known = {f.name: f for f in fields(cls)}
+        if name not in known:
+            raise EscError(f"--hp {name}: not a hyperparameter of {method}; "
+                           f"known: {', '.join(known)}")
+        default = getattr(hyper, name)
+        try:
+            if isinstance(default, tuple):
+                parsed = tuple(int(v) for v in str(value).split(",")) if isinstance(
+                    value, str) else tuple(value)
+            else:
+                parsed = type(default)(value)
+        except ValueError:
+            raise EscError(f"--hp {name}={value}: expected a {type(default).__name__}") from None
+        hyper = replace(hyper, **{name: parsed})
+    _check_hyper(hyper)
+    return hyper
+
+
+def _check_hyper(h: DQNHyper) -> None:
+    for name in ("buffer_size", "batch_size", "train_frequency", "target_network_frequency"):
+        if getattr(h, name) < 1:
+            raise EscError(f"--hp {name}={getattr(h, name)}: must be at least 1")
+    if h.learning_starts < 0 or not 0 <= h.gamma <= 1 or h.learning_rate <= 0:
+        raise EscError("--hp: learning_starts >= 0, 0 <= gamma <= 1 and learning_rate > 0")
+    if not 0 < h.exploration_fraction <= 1:
+        raise EscError(f"--hp exploration_fraction={h.exploration_fraction}: must be in (0, 1]")
+    if any(w < 1 for w in h.hidden + getattr(h, "v_hidden", ())):
+        raise EscError("--hp hidden sizes must be at least 1")
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    task: str
+    method: str
+    seeds: int = 1
+    steps: int = 150_000
+    eval_every: int = 10_000
+    eval_episodes: int = 50
+    seed: int = 0
+    room_size: int | None = None
+    boxes: int | None = None
+    max_episode_steps: int | None = None
+    hyper: dict = field(default_factory=dict)  # overrides of the method's defaults
+
+    def validate(self) -> None:
+        if self.method not in METHODS:
+            raise EscError(f"--method {self.method}: unknown; known methods: {', '.join(METHODS)}")
+        for name in ("seeds", "steps", "eval_every", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise EscError(f"--{name.replace('_', '-')} {getattr(self, name)}: "
+                               "must be at least 1")
+        if self.seed < 0:
+            raise EscError(f"--seed {self.seed}: must be 0 or more")
+
+
+def eval_steps(steps: int, every: int) -> list[int]:
+    """Steps after which the greedy policy is evaluated: every ``every`` and the last one."""
+    return sorted({*range(every, steps + 1, every), steps})
+
+
+def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:
+    slope = (end_e - start_e) / duration
+    return max(slope * t + start_e, end_e)
+
+
+# -- pre-trained pieces --------------------------------------------------------------------
+@dataclass
+class Pretrained:
+    """The inputs a method needs, opened from ``--set`` through the manifests' lineage."""
+
+    inputs: dict[str, Artifact] = field(default_factory=dict)
+    vae: torch.nn.Module | None = None
+    sf: torch.nn.Module | None = None
+    projection: object | None = None  # esc_cli.projection.Projection
+    dataset: Artifact | None = None
+
+
+def open_pretrained(method: str, set_path: Path | None) -> Pretrained:
+    """Check and open what ``method`` needs; EscError (nothing written) on any problem."""
+    if method not in NEEDS_SET:
+        return Pretrained()
+    if set_path is None:
+        raise EscError(f"--method {method} needs --set: the path of a set artifact "
+                       "(esc build-set); the sf, vae and dataset are found through it")
+    set_art = open_artifact(set_path, kind="set")
+    sf_art = set_art.input_artifact("sf")
+    if method == "dqn-embodied":
+        from esc_cli.embodied_set import load_set
+        from esc_cli.projection import Projection
+        from esc_cli.sf import load_sf
+
+        prototypes, _ = load_set(set_art)
+        sf = load_sf(sf_art, "cpu").eval()
+        projection = Projection(torch.as_tensor(prototypes, dtype=torch.float32))
+        return Pretrained({"set": set_art, "sf": sf_art}, sf=sf, projection=projection)
+    if method == "dqn-vae":
+        from esc_cli.vae import load_vae
+
+        vae_art = sf_art.input_artifact("vae")
+        return Pretrained({"vae": vae_art}, vae=load_vae(vae_art, "cpu").eval())
+    dataset = sf_art.input_artifact("dataset")  # er
+    return Pretrained({"dataset": dataset}, dataset=dataset)
+
+
+# -- shared tables of distinct views -------------------------------------------------------
+class ViewTable:
+    """Distinct views -> row ids, with frozen per-view features computed once per view.
+
+    ``features`` maps a name to a function (B, 7, 7, 3) uint8 tensor -> (B, ...) tensor,
+    always called on FEATURE_BLOCK rows (zero-padded), so each view's value is the same
+    whichever views it was computed with.
+    """
+
+    def __init__(self, features: dict | None = None, capacity: int = 4096):
+        self.index: dict[bytes, int] = {}
+        self.views = torch.zeros((capacity, VIEW, VIEW, 3), dtype=torch.uint8)  # (V, 7, 7, 3)
+        self.feature_fns = features or {}
+        self.values: dict[str, torch.Tensor] = {}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def ids(self, views: np.ndarray) -> np.ndarray:
+        """Row ids (B,) int64 of views (B, 7, 7, 3) uint8, adding (and featurising) new ones."""
+        out = np.empty(len(views), dtype=np.int64)
+        new: list[int] = []
+        for i, view in enumerate(views):
+            key = view.tobytes()
+            row = self.index.get(key)
+            if row is None:
+                row = self.index[key] = len(self.index)
+                new.append(row)
+                if row >= len(self.views):
+                    self.views = torch.cat([self.views, torch.zeros_like(self.views)])
+                self.views[row] = torch.from_numpy(np.ascontiguousarray(view))
+            out[i] = row
+        if new:
+            self._featurise(new)
+        return out
+
+    @torch.no_grad()
+    def _featurise(self, rows: list[int]) -> None:
+        for name, fn in self.feature_fns.items():
+            for start in range(0, len(rows), FEATURE_BLOCK):
+                block = rows[start:start + FEATURE_BLOCK]
+                batch = torch.zeros((FEATURE_BLOCK, VIEW, VIEW, 3), dtype=torch.uint8)
+                batch[: len(block)] = self.views[block]
+                value = fn(batch)[: len(block)]  # (b, ...)
+                table = self.values.get(name)
+                if table is None:
+                    table = torch.zeros((len(self.views), *value.shape[1:]), dtype=value.dtype)
+                if len(table) < len(self.views):
+                    grown = torch.zeros((len(self.views), *table.shape[1:]), dtype=table.dtype)
+                    grown[: len(table)] = table
+                    table = grown
+                table[block] = value
+                self.values[name] = table
+
+
+def sf_projector(sf, projection):
+    """Pi for every action: views (B, 7, 7, 3) -> nearest prototype index (B, 6), x alone."""
+
+    def protos(views: torch.Tensor) -> torch.Tensor:
+        psi = sf(views)  # (B, 6, d): psi(x, a) for each action, from the view x only
+        index, _ = projection.nearest(psi.reshape(-1, psi.shape[-1]))  # (B * 6,)
+        return index.reshape(len(views), N_ACTIONS)
+
+    return protos
+
+
+# -- replay ------------------------------------------------------------------------------
+class Replay:
+    """N seeds' replay buffers as (N, capacity) tensors; all seeds fill in lockstep."""
+
+    FIELDS = {"obs": torch.int64, "next_obs": torch.int64, "action": torch.int64,
+              "reward": torch.float32, "terminated": torch.float32, "text": torch.int64,
+              "next_text": torch.int64}
+
+    def __init__(self, n: int, capacity: int):
+        self.n, self.capacity, self.size, self.pos = n, capacity, 0, 0
+        self.data = {k: torch.zeros((n, capacity), dtype=t) for k, t in self.FIELDS.items()}
+
+    def add(self, **values: np.ndarray) -> None:  # each (N,)
+        for k, v in values.items():
+            self.data[k][:, self.pos] = torch.as_tensor(v, dtype=self.FIELDS[k])
+        self.pos = (self.pos + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        """rows (N, B) int64 in [0, size) -> each field (N, B)."""
+        return {k: v.gather(1, rows) for k, v in self.data.items()}
+
+
+class PretrainData:
+    """er: the whole pre-training dataset, shared read-only by every seed's replay.
+
+    Reward 0 (the dataset is reward-free), terminated as stored (never true: episodes only
+    time out). Its z is the task's own mission followed by the status read from the view's
+    carried-object cell, i.e. the text the agent's text sensor would have produced there.
+    """
+
+    def __init__(self, dataset: Artifact, mission: str, texts: TextTable):
+        from esc_cli.data import open_dataset
+
+        group = open_dataset(dataset)
+        self.obs = torch.from_numpy(np.asarray(group["obs"][:]))  # (M, 7, 7, 3) uint8
+        self.next_obs = torch.from_numpy(np.asarray(group["next_obs"][:]))
+        self.action = torch.from_numpy(np.asarray(group["action"][:]).astype(np.int64))
+        self.terminated = torch.from_numpy(np.asarray(group["terminated"][:]).astype(np.float32))
+        self.text = self._texts(self.obs, mission, texts)  # (M,) int64
+        self.next_text = self._texts(self.next_obs, mission, texts)
+
+    @staticmethod
+    def _texts(views: torch.Tensor, mission: str, texts: TextTable) -> torch.Tensor:
+        carried = views[:, VIEW // 2, VIEW - 1, :2].numpy()  # (M, 2) object, colour
+        codes, inverse = np.unique(carried, axis=0, return_inverse=True)
+        strings = [f"{mission} {status_from_view(_cell_view(c))}" for c in codes]
+        return torch.from_numpy(texts.ids(strings)[inverse.reshape(-1)])
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+
+def _cell_view(code: np.ndarray) -> np.ndarray:
+    view = np.zeros((VIEW, VIEW, 3), np.uint8)
+    view[VIEW // 2, VIEW - 1, :2] = code
+    return view
+
+
+# -- targets (Algorithm 2 and DQN) -----------------------------------------------------------
+def dqn_target(reward, terminated, q_next, gamma: float):
+    """r + gamma * max_a' Q_target(x', a'); reward, terminated (N, B), q_next (N, B, 6)."""
+    return reward + gamma * (1.0 - terminated) * q_next.max(dim=-1).values
+
+
+def embodied_q_target(reward, terminated, q_next, next_protos, prototypes, v_target,
+                      gamma: float):
+    """Q's target r + gamma * V_proj(Pi(x', argmax_a' Q(x', a'))), from the target nets.
+
+    q_next (N, B, 6) = Q_target(x', .); next_protos (N, B, 6) = the prototype index of
+    Pi(x', a') for every a'; prototypes (K, d); v_target maps (N, B, d) -> (N, B, 1).
+    """
+    best = q_next.argmax(dim=-1, keepdim=True)  # (N, B, 1)
+    e_next = prototypes[next_protos.gather(-1, best).squeeze(-1)]  # (N, B, d)
+    return reward + gamma * (1.0 - terminated) * v_target(e_next).squeeze(-1)
+
+
+def embodied_v_target(reward, terminated, q_next, gamma: float):
+    """V_proj's target r + gamma * max_a' Q_target(x', a') (the DQN target)."""
+    return dqn_target(reward, terminated, q_next, gamma)
+
+
+# -- the agent: batched networks and their inputs ----------------------------------------------
+class Agent:
+    """Q (and V_proj) over N seeds, plus how a batch of row ids becomes network inputs."""
+
+    def __init__(self, method: str, hyper: DQNHyper, seeds: list[int], views: ViewTable,
+                 texts: TextTable | None, pretrained: Pretrained):
+        self.method, self.hyper, self.views, self.texts = method, hyper, views, texts
+        n = len(seeds)
+        x_dim = VIEW * VIEW * 3
+        if method == "dqn-vae":
+            x_dim = int(views.values["phi"].shape[1])
+        in_dim = x_dim + (TEXT_DIM if texts is not None else 0)
+        self.q = BatchedMLP(n, [in_dim, *hyper.hidden, N_ACTIONS], seeds)
+        self.q_target = copy.deepcopy(self.q)
+        self.q_opt = torch.optim.Adam(self.q.parameters(), lr=hyper.learning_rate, fused=True)
+        self.prototypes = None
+        if method == "dqn-embodied":
+            self.prototypes = pretrained.projection.prototypes  # (K, d)
+            d = self.prototypes.shape[1]
+            v_seeds = [s + 7_919_000 for s in seeds]  # a stream of its own per seed
+            self.v = BatchedMLP(n, [d, *hyper.v_hidden, 1], v_seeds)
+            self.v_target = copy.deepcopy(self.v)
+            self.v_opt = torch.optim.Adam(self.v.parameters(), lr=hyper.v_learning_rate,
+                                          fused=True)
+
+    def inputs(self, obs_views: torch.Tensor | None, obs_ids: torch.Tensor | None,
+               text_ids: torch.Tensor) -> torch.Tensor:
+        """Q's input (N, B, in): x (or phi_VAE(x)) then z; obs ids or raw views (N, B, 7, 7, 3)."""
+        if self.method == "dqn-vae":
+            x = self.views.values["phi"][obs_ids]  # (N, B, d)
+        else:
+            views = obs_views if obs_views is not None else self.views.views[obs_ids]
+            x = views.flatten(-3).float()  # (N, B, 147)
+        if self.texts is None:
+            return x
+        return torch.cat([x, self.texts.vectors[text_ids]], dim=-1)  # (N, B, 147 + 384)
+
+    def sync_targets(self) -> None:
+        self.q_target.load_state_dict(self.q.state_dict())
+        if self.method == "dqn-embodied":
+            self.v_target.load_state_dict(self.v.state_dict())
+
+    def update(self, batch: dict) -> dict[str, float]:
+        """One iteration: both targets from the target nets, then Q's step, then V_proj's."""
+        h = self.hyper
+        reward, terminated, action = batch["reward"], batch["terminated"], batch["action"]
+        with torch.no_grad():
+            q_next = self.q_target(batch["next_input"])  # (N, B, 6)
+            if self.method == "dqn-embodied":
+                y_q = embodied_q_target(reward, terminated, q_next, batch["next_protos"],
+                                        self.prototypes, self.v_target, h.gamma)
+                y_v = embodied_v_target(reward, terminated, q_next, h.gamma)
+            else:
+                y_q = dqn_target(reward, terminated, q_next, h.gamma)  # (N, B)
+        q_taken = self.q(batch["input"]).gather(-1, action[..., None]).squeeze(-1)  # (N, B)
+        q_loss = per_seed_mse(q_taken, y_q)
+        self.q_opt.zero_grad()
+        q_loss.backward()
+        self.q_opt.step()
+        losses = {"q_loss": q_loss.item() / len(reward)}
+        if self.method == "dqn-embodied":
+            e = self.prototypes[batch["protos"]]  # (N, B, d): Pi(x, a)
+            v_loss = per_seed_mse(self.v(e).squeeze(-1), y_v)
+            self.v_opt.zero_grad()
+            v_loss.backward()
+            self.v_opt.step()
+            losses["v_loss"] = v_loss.item() / len(reward)
+        return losses
+
+    def weights(self) -> dict[str, torch.Tensor]:
+        out = {f"q.{k}": v.detach().contiguous() for k, v in self.q.state_dict().items()}
+        if self.method == "dqn-embodied":
+            out |= {f"v_proj.{k}": v.detach().contiguous() for k, v in self.v.state_dict().items()}
+        return out
+
+
+# -- the side-by-side run ----------------------------------------------------------------
+def seed_rng(seed: int, stream: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, stream]))
+
+
+def env_seed(seed: int, *keys: int) -> int:
+    return int(np.random.SeedSequence([seed, *keys]).generate_state(1)[0])
+
+
+class Runner:
+    """Everything one side-by-side run holds: envs, tables, replay, agent; step by step."""
+
+    def __init__(self, config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper,
+                 pretrained: Pretrained):
+        self.config, self.spec, self.hyper = config, spec, hyper
+        self.seeds = [config.seed + i for i in range(config.seeds)]
+        n = len(self.seeds)
+        method = config.method
+        features = {}
+        if method == "dqn-vae":
+            features["phi"] = pretrained.vae.encode_mean
+        if method == "dqn-embodied":
+            features["protos"] = sf_projector(pretrained.sf, pretrained.projection)
+        self.views = ViewTable(features)
+        self.texts = None if method == "dqn-no-text" else TextTable()
+        self.envs = [TaskEnv(spec) for _ in range(n)]
+        self.pretrain = None
+        if method == "er":
+            mission = self.envs[0].reset(seed=0)[1].rsplit(" and I have ", 1)[0]
+            self.pretrain = PretrainData(pretrained.dataset, mission, self.texts)
+        self.views.ids(np.zeros((1, VIEW, VIEW, 3), np.uint8))  # featurise once: sizes known
+        self.agent = Agent(method, hyper, self.seeds, self.views, self.texts, pretrained)
+        self.replay = Replay(n, min(hyper.buffer_size, config.steps))
+        # each seed's own streams: exploration coins and random actions, replay sampling
+        explore_rngs = [seed_rng(s, 1) for s in self.seeds]
+        self.coin = np.stack([r.random(config.steps) for r in explore_rngs])  # (N, steps)
+        self.random_action = np.stack([r.integers(0, N_ACTIONS, config.steps)
+                                       for r in explore_rngs])  # (N, steps)
+        self.sample_rngs = [seed_rng(s, 2) for s in self.seeds]
+        first = [env.reset(seed=env_seed(s, 3)) for env, s in zip(self.envs, self.seeds,
+                                                                 strict=True)]
+        self.obs = np.stack([view for view, _ in first])  # (N, 7, 7, 3)
+        self.text = [text for _, text in first]
+        self.eval_envs = [[TaskEnv(spec) for _ in range(config.eval_episodes)] for _ in self.seeds]
+
+    def _text_ids(self, texts: list[str]) -> np.ndarray:
+        return self.texts.ids(texts) if self.texts is not None else np.zeros(len(texts), np.int64)
+
+    @torch.no_grad()
+    def act(self, t: int) -> np.ndarray:
+        """epsilon-greedy actions (N,) at global step t, one forward for all seeds."""
+        h = self.hyper
+        eps = linear_schedule(h.start_e, h.end_e, max(1, int(h.exploration_fraction *
+                                                              self.config.steps)), t)
+        obs_ids = torch.from_numpy(self.views.ids(self.obs))[:, None]  # (N, 1)
+        text_ids = torch.from_numpy(self._text_ids(self.text))[:, None]
+        q = self.agent.q(self.agent.inputs(None, obs_ids, text_ids))  # (N, 1, 6)
+        greedy = q[:, 0].argmax(dim=-1).numpy()
+        return np.where(self.coin[:, t] < eps, self.random_action[:, t], greedy)
+
+    def env_step(self, actions: np.ndarray) -> None:
+        """Step every seed's env, store the transitions, reset the envs that ended."""
+        n = len(self.envs)
+        next_obs = np.empty_like(self.obs)  # x' of the transitions
+        obs_after = np.empty_like(self.obs)  # x of the next step (a reset view if it ended)
+        next_text, text_after = [""] * n, [""] * n
+        rewards, terminated = np.zeros(n), np.zeros(n)
+        for i, env in enumerate(self.envs):
+            view, text, reward, term, trunc, _ = env.step(int(actions[i]))
+            next_obs[i], next_text[i], rewards[i], terminated[i] = view, text, reward, term
+            if term or trunc:
+                view, text = env.reset()
+            obs_after[i], text_after[i] = view, text
+        self.replay.add(obs=self.views.ids(self.obs), next_obs=self.views.ids(next_obs),
+                        action=actions, reward=rewards, terminated=terminated,
+                        text=self._text_ids(self.text), next_text=self._text_ids(next_text))
+        self.obs, self.text = obs_after, text_after
+
+    def sample(self) -> dict:
+        """One batch (N, B) per seed from its own replay (er: plus the whole dataset)."""
+        h, replay, agent = self.hyper, self.replay, self.agent
+        total = replay.size + (len(self.pretrain) if self.pretrain is not None else 0)
+        rows = torch.from_numpy(np.stack([r.integers(0, total, h.batch_size)
+                                          for r in self.sample_rngs]))  # (N, B)
+        if self.pretrain is None:
+            b = replay.sample(rows)
+            batch = {"input": agent.inputs(None, b["obs"], b["text"]),
+                     "next_input": agent.inputs(None, b["next_obs"], b["next_text"])}
+            if self.config.method == "dqn-embodied":
+                protos = self.views.values["protos"]  # (V, 6)
+                batch["protos"] = protos[b["obs"]].gather(-1, b["action"][..., None]).squeeze(-1)
+                batch["next_protos"] = protos[b["next_obs"]]  # (N, B, 6)
+            return {**batch, "reward": b["reward"], "terminated": b["terminated"],
+                    "action": b["action"]}
+        return self._sample_er(rows)
+
+    def _sample_er(self, rows: torch.Tensor) -> dict:
+        pre, replay, agent = self.pretrain, self.replay, self.agent
+        m = len(pre)
+        from_pre = rows < m  # (N, B): rows [0, m) are the dataset's, the rest the seed's own
+        own = replay.sample((rows - m).clamp(0, max(replay.size - 1, 0)))
+        pre_rows = rows.clamp(max=m - 1)
+        mask5 = from_pre[..., None, None, None]
+
+        def pick(pre_value, own_value):
+            return torch.where(from_pre, pre_value, own_value)
+
+        obs = torch.where(mask5, pre.obs[pre_rows], self.views.views[own["obs"]])
+        next_obs = torch.where(mask5, pre.next_obs[pre_rows], self.views.views[own["next_obs"]])
+        text = pick(pre.text[pre_rows], own["text"])
+        next_text = pick(pre.next_text[pre_rows], own["next_text"])
+        return {"input": agent.inputs(obs, None, text),
+                "next_input": agent.inputs(next_obs, None, next_text),
+                "reward": pick(torch.zeros(()), own["reward"]),
+                "terminated": pick(pre.terminated[pre_rows], own["terminated"]),
+                "action": pick(pre.action[pre_rows], own["action"])}
+
+    @torch.no_grad()
+    def evaluate(self, round_: int) -> tuple[np.ndarray, np.ndarray]:
+        """Greedy success rate and mean return (N,) over each seed's K fresh episodes."""
+        n, k = len(self.seeds), self.config.eval_episodes
+        obs = np.zeros((n, k, VIEW, VIEW, 3), np.uint8)
+        texts = [[""] * k for _ in range(n)]
+        for i, s in enumerate(self.seeds):
+            for j, env in enumerate(self.eval_envs[i]):
+                obs[i, j], texts[i][j] = env.reset(seed=env_seed(s, 4, round_, j))
+        active = np.ones((n, k), bool)
+        success = np.zeros((n, k))
+        returns = np.zeros((n, k))
+        while active.any():
+            obs_ids = torch.from_numpy(self.views.ids(obs.reshape(-1, VIEW, VIEW, 3))).view(n, k)
+            text_ids = torch.from_numpy(self._text_ids(sum(texts, []))).view(n, k)
+            greedy = self.agent.q(self.agent.inputs(None, obs_ids, text_ids)).argmax(-1).numpy()
+            for i, j in zip(*np.nonzero(active), strict=True):
+                view, text, reward, term, trunc, info = self.eval_envs[i][j].step(
+                    int(greedy[i, j]))
+                obs[i, j], texts[i][j] = view, text
+                returns[i, j] += reward
+                if term or trunc:
+                    active[i, j] = False
+                    success[i, j] = info["success"]
+        return success.mean(axis=1), returns.mean(axis=1)
+
+
+def run_config(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper) -> dict:
+    """The manifest config: every option, defaults resolved (hashed into the run's id)."""
+    return {
+        "method": config.method,
+        "task": config.task,
+        "task_params": spec.params(),
+        "text_dim": 0 if config.method == "dqn-no-text" else TEXT_DIM,
+        "seeds": config.seeds,
+        "seed": config.seed,
+        "steps": config.steps,
+        "eval_every": config.eval_every,
+        "eval_episodes": config.eval_episodes,
+        "hyper": asdict(hyper),
+    }
+
+
+def train(runner: Runner, on_eval=None, on_step=None) -> tuple[list[tuple], dict]:
+    """The CleanRL-style loop over all seeds at once; returns curve rows and metrics."""
+    config, hyper, agent = runner.config, runner.hyper, runner.agent
+    evals = set(eval_steps(config.steps, config.eval_every))
+    rows: list[tuple] = []
+    losses: dict[str, float] = {}
+    t0 = time.perf_counter()
+    eval_seconds = 0.0
+    for global_step in range(config.steps):
+        actions = runner.act(global_step)
+        runner.env_step(actions)
+        if global_step >= hyper.learning_starts and global_step % hyper.train_frequency == 0:
+            losses = agent.update(runner.sample())
+        if global_step % hyper.target_network_frequency == 0:
+            agent.sync_targets()
+        if global_step + 1 in evals:
+            e0 = time.perf_counter()
+            success, returns = runner.evaluate(len(rows) // len(runner.seeds))
+            eval_seconds += time.perf_counter() - e0
+            rows += [(s, global_step + 1, float(sr), float(mr))
+                     for s, sr, mr in zip(runner.seeds, success, returns, strict=True)]
+            if on_eval is not None:
+                on_eval(global_step + 1, success)
+        if on_step is not None:
+            on_step(global_step + 1, losses)
+    seconds = time.perf_counter() - t0
+    env_steps = config.steps * config.seeds
+    metrics = {
+        "seconds": round(seconds, 3),
+        "eval_seconds": round(eval_seconds, 3),
+        "env_steps": env_steps,
+        "env_steps_per_s": round(env_steps / max(seconds - eval_seconds, 1e-9), 1),
+        "distinct_views": len(runner.views),
+        "distinct_texts": len(runner.texts) if runner.texts is not None else 0,
+        **{f"final_{k}": round(v, 6) for k, v in losses.items()},
+    }
+    return rows, metrics
+
+
+def write_curves(path: Path, rows: list[tuple]) -> None:
+    with path.open("w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(CURVE_COLUMNS)
+        for seed, step, success, mean_return in sorted(rows, key=lambda r: (r[0], r[1])):
+            writer.writerow([seed, step, f"{success:.6g}", f"{mean_return:.6g}"])
+
+
+def finetune(config: FinetuneConfig, set_path: Path | None = None, out: Path | None = None,
+             force: bool = False, quiet: bool = False, threads: int = 1) -> tuple[Artifact, bool]:
+    """Run the stage; returns the run artifact and whether it already existed (skipped).
+
+    ``threads``: torch intra-op threads while training. One by default: the networks are
+    small, so a second thread buys little and, on a busy machine, its spin-waits can slow
+    a run down many times over.
+    """
+    config.validate()
+    if threads < 1:
+        raise EscError(f"--threads {threads}: must be at least 1")
+    spec = resolve_task(config.task, config.room_size, config.boxes, config.max_episode_steps)
+    hyper = make_hyper(config.method, config.hyper)
+    pretrained = open_pretrained(config.method, set_path)
+    writer = ArtifactWriter("run", run_config(config, spec, hyper), inputs=pretrained.inputs,
+                            out=out, force=force, runtime={"device": "cpu", "threads": threads})
+    if (existing := writer.existing()) is not None:
+        return existing, True
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return _run(config, spec, hyper, pretrained, writer, quiet)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pretrained,
+         writer: ArtifactWriter, quiet: bool) -> tuple[Artifact, bool]:
+    runner = Runner(config, spec, hyper, pretrained)
+    partial = writer.begin()
+    try:
+        with progress(quiet) as bar:
+            task = bar.add_task(f"finetune {config.method}", total=config.steps,
+                                status=f"{config.seeds} seeds")
+            latest = {"success": None}
+
+            def on_eval(step, success):
+                latest["success"] = float(np.mean(success))
+
+            def on_step(step, losses):
+                if step % 200 == 0 or step == config.steps:
+                    sr = latest["success"]
+                    text = f"success {sr:.2f}" if sr is not None else "success -"
+                    if "q_loss" in losses:
+                        text += f"  q_loss {losses['q_loss']:.4f}"
+                    bar.update(task, completed=step, status=text)
+
+            rows, metrics = train(runner, on_eval, on_step)
+        write_curves(partial / "curves.csv", rows)
+        weights = runner.agent.weights()
+        save_file(weights, str(partial / "model.safetensors"),
+                  metadata={"seeds": ",".join(map(str, runner.seeds)), "method": config.method})
+    except BaseException:
+        writer.abandon()  # no resume for finetune: an interrupted run leaves nothing
+        raise
+    final = {s: sr for s, step, sr, _ in rows if step == config.steps}
+    metrics["final_success_mean"] = round(float(np.mean(list(final.values()))), 6)
+    writer.metrics = metrics
+    writer.shapes = {"curves.csv": [len(rows), len(CURVE_COLUMNS)],
+                     **{k: list(v.shape) for k, v in weights.items()}}
+    writer.dtypes = {"curves.csv": "csv", **{k: str(v.dtype).removeprefix("torch.")
+                                             for k, v in weights.items()}}
+    return writer.commit(), False

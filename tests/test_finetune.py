@@ -1,0 +1,289 @@
+"""esc finetune: the targets of Algorithm 2, seed independence, er's buffer, bad input."""
+
+from __future__ import annotations
+
+import copy
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from typer.testing import CliRunner
+
+from esc_cli import finetune as ft
+from esc_cli.cli import app
+from esc_cli.qnets import BatchedLinear, BatchedMLP, per_seed_mse
+from esc_cli.tasks import resolve_task
+
+FAST = {"learning_starts": 50, "target_network_frequency": 100, "batch_size": 8,
+        "hidden": (16, 16)}
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """As the stage runs (--threads 1): small nets, so a second thread only adds waiting."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def small(method: str, seeds: int, seed: int = 0, steps: int = 400, **kw) -> ft.FinetuneConfig:
+    hyper = dict(FAST, **({"v_hidden": (16,)} if method == "dqn-embodied" else {}))
+    return ft.FinetuneConfig(task=kw.pop("task", "put-near"), method=method, seeds=seeds,
+                             steps=steps, eval_every=200, eval_episodes=3, seed=seed,
+                             hyper=hyper, **kw)
+
+
+def runner(config: ft.FinetuneConfig, set_path=None) -> ft.Runner:
+    spec = resolve_task(config.task, config.room_size, config.boxes, config.max_episode_steps)
+    return ft.Runner(config, spec, ft.make_hyper(config.method, config.hyper),
+                     ft.open_pretrained(config.method, set_path))
+
+
+@pytest.fixture(scope="session")
+def tiny_set(tiny_dataset, tmp_path_factory):
+    """A real vae -> sf -> set chain on the tiny dataset, with tiny step counts."""
+    from esc_cli.embodied_set import BuildSetConfig, build_set
+    from esc_cli.sf import SFConfig, train_sf
+    from esc_cli.vae import VAEConfig, train_vae
+
+    root = tmp_path_factory.mktemp("pretrained")
+    vae, _ = train_vae(VAEConfig(latent_dim=8, hidden=32, steps=20, batch_size=64,
+                                 eval_per_domain=20), tiny_dataset.path, out=root / "vae",
+                       quiet=True, threads=1)
+    sf, _ = train_sf(SFConfig(steps=20, batch_size=64, hidden=32, head_hidden=16,
+                              eval_per_domain=20), tiny_dataset.path, vae.path,
+                     out=root / "sf", quiet=True, threads=1)
+    built, _ = build_set(BuildSetConfig(k=12, max_iter=5), tiny_dataset.path, sf.path,
+                         out=root / "set", quiet=True)
+    return built
+
+
+# -- the update targets on hand-built batches -----------------------------------------------
+def test_dqn_target_by_hand():
+    reward = torch.tensor([[1.0, 0.0]])  # (N=1, B=2)
+    terminated = torch.tensor([[0.0, 1.0]])
+    q_next = torch.tensor([[[0.0, 2.0, 1.0, 0.0, 0.0, 0.0], [5.0, 0, 0, 0, 0, 0]]])
+    y = ft.dqn_target(reward, terminated, q_next, gamma=0.5)
+    assert y.tolist() == [[1.0 + 0.5 * 2.0, 0.0]]  # terminal: no bootstrap
+
+
+def test_embodied_targets_by_hand():
+    prototypes = torch.tensor([[1.0, 0.0], [0.0, 3.0], [2.0, 2.0]])  # (K=3, d=2)
+    reward = torch.tensor([[0.1, 10.0], [0.0, 0.0]])  # (N=2, B=2)
+    terminated = torch.tensor([[0.0, 1.0], [0.0, 0.0]])
+    q_next = torch.zeros(2, 2, 6)
+    q_next[0, 0, 4] = 7.0  # argmax a' = 4
+    q_next[0, 1, 1] = 9.0
+    q_next[1, 0, 0] = -1.0  # all others 0: argmax is action 1 (first of the ties)
+    q_next[1, 1, 5] = 2.0
+    next_protos = torch.tensor([[[0, 0, 0, 0, 2, 0], [1, 1, 1, 1, 1, 1]],
+                                [[2, 1, 0, 0, 0, 0], [0, 0, 0, 0, 0, 1]]])  # Pi(x', a')
+
+    def v_target(e):  # V_proj(e) = e_0 + 10 e_1, (N, B, d) -> (N, B, 1)
+        return (e[..., :1] + 10 * e[..., 1:])
+
+    y_q = ft.embodied_q_target(reward, terminated, q_next, next_protos, prototypes, v_target,
+                               gamma=0.5)
+    # (0,0): Pi = prototype 2 -> V = 22; (0,1): terminal; (1,0): action 1 -> prototype 1 ->
+    # V = 30; (1,1): action 5 -> prototype 1 -> 30
+    torch.testing.assert_close(y_q, torch.tensor([[0.1 + 0.5 * 22, 10.0], [15.0, 15.0]]))
+    y_v = ft.embodied_v_target(reward, terminated, q_next, gamma=0.5)
+    torch.testing.assert_close(y_v, torch.tensor([[0.1 + 0.5 * 7, 10.0], [0.0, 1.0]]))
+
+
+def test_update_moves_q_toward_its_target_and_v_toward_its_own(tiny_set):
+    r = runner(small("dqn-embodied", 2), tiny_set.path)
+    for t in range(60):
+        r.env_step(r.act(t))
+    agent = r.agent
+    batch = r.sample()
+    before_q, before_v = copy.deepcopy(agent.q), copy.deepcopy(agent.v)
+    losses = agent.update(batch)
+    assert set(losses) == {"q_loss", "v_loss"}
+    with torch.no_grad():  # the targets came from the (unchanged) target networks
+        q_next = agent.q_target(batch["next_input"])
+        y_v = ft.embodied_v_target(batch["reward"], batch["terminated"], q_next, 0.99)
+        e = agent.prototypes[batch["protos"]]
+        old = per_seed_mse(before_v(e).squeeze(-1), y_v)
+        new = per_seed_mse(agent.v(e).squeeze(-1), y_v)
+    assert new < old
+    assert not torch.equal(before_q.layers[0].weight, agent.q.layers[0].weight)
+
+
+# -- batched networks: each seed only its own slice -----------------------------------------
+def test_batched_layers_keep_seeds_apart():
+    alone = BatchedMLP(1, [5, 4, 3], seeds=[7])
+    among = BatchedMLP(3, [5, 4, 3], seeds=[1, 7, 9])
+    assert torch.equal(alone.layers[0].weight[0], among.layers[0].weight[1])  # init by seed
+    x = torch.randn(3, 6, 5)
+    loss = among(x)[0].square().mean()  # seed 0's loss only
+    loss.backward()
+    assert among.layers[0].weight.grad[0].abs().sum() > 0
+    assert among.layers[0].weight.grad[1:].abs().sum() == 0
+    lone_row = BatchedLinear(2, 5, 4, seeds=[1, 2])
+    one = torch.randn(2, 1, 5)
+    assert torch.equal(lone_row(one)[1], BatchedLinear(1, 5, 4, seeds=[2])(one[1:])[0])
+
+
+@pytest.mark.parametrize("method", ["dqn", "dqn-no-text"])
+def test_a_seed_is_the_same_alone_or_among_others(method):
+    """Seed 5 alone vs as the third of seeds 3..6: the same curve, weights within 1e-6.
+
+    Tolerance: the curve (every evaluation's success rate and mean return) must be exactly
+    equal, the weights equal to within 1e-6 absolute. Each seed's numbers depend only on its
+    own slice, but a batched matmul may pick another kernel for another N and round the last
+    bit differently (seen here: differences of ~1e-9 in weights of size ~0.05, float32
+    rounding); the acting forward pads its one row to two so it stays on the same kernel.
+    Such differences do not change a greedy action in a short run; over a long run one could
+    flip an exact tie, and from there on the two runs are different samples of one seed.
+    """
+    lone, many = runner(small(method, 1, seed=5)), runner(small(method, 4, seed=3))
+    rows_lone, _ = ft.train(lone)
+    rows_many, _ = ft.train(many)
+    assert rows_lone == [row for row in rows_many if row[0] == 5]
+    assert {row[0] for row in rows_many} == {3, 4, 5, 6}
+    for k, v in lone.agent.q.seed_state(0).items():
+        torch.testing.assert_close(v, many.agent.q.seed_state(2)[k], atol=1e-6, rtol=0)
+    assert not torch.equal(many.agent.q.seed_state(0)["layers.0.weight"],
+                           many.agent.q.seed_state(1)["layers.0.weight"])
+
+
+def test_dqn_embodied_seed_is_the_same_alone_or_among_others(tiny_set):
+    lone = runner(small("dqn-embodied", 1, seed=2, steps=300), tiny_set.path)
+    many = runner(small("dqn-embodied", 3, seed=1, steps=300), tiny_set.path)
+    rows_lone, _ = ft.train(lone)
+    rows_many, _ = ft.train(many)
+    assert rows_lone == [row for row in rows_many if row[0] == 2]
+    for k, v in lone.agent.v.seed_state(0).items():
+        torch.testing.assert_close(v, many.agent.v.seed_state(1)[k], atol=1e-6, rtol=0)
+
+
+# -- the projection, the VAE features and er's buffer -----------------------------------------
+def test_projection_uses_the_view_alone(tiny_set):
+    from esc_cli.embodied_set import load_set
+    from esc_cli.sf import load_sf
+
+    r = runner(small("dqn-embodied", 2, task="MiniGrid-Fetch-5x5-N2-v0"), tiny_set.path)
+    for t in range(120):
+        r.env_step(r.act(t))
+    sf, (prototypes, _) = load_sf(tiny_set.input_artifact("sf")), load_set(tiny_set)
+    views = r.views.views[: len(r.views)]
+    with torch.no_grad():
+        psi = sf(views)  # (V, 6, d) from x alone
+    dist = (psi[:, :, None, :] - prototypes[None, None]).square().sum(-1)  # (V, 6, K)
+    assert torch.equal(r.views.values["protos"][: len(r.views)], dist.argmin(-1))
+    # the texts (mission + status) differ between episodes, the projection has no text input
+    assert len(r.texts) > 1 and r.agent.q.layers[0].weight.shape[1] == 147 + 384
+    assert r.agent.v.layers[0].weight.shape[1] == prototypes.shape[1]
+
+
+def test_dqn_vae_feeds_the_frozen_vae_mean(tiny_set):
+    from esc_cli.vae import load_vae
+
+    r = runner(small("dqn-vae", 1), tiny_set.path)
+    for t in range(30):
+        r.env_step(r.act(t))
+    vae = load_vae(tiny_set.input_artifact("sf").input_artifact("vae"))
+    views = r.views.views[: len(r.views)]
+    with torch.no_grad():
+        np.testing.assert_allclose(r.views.values["phi"][: len(r.views)],
+                                   vae.encode_mean(views), atol=1e-5)
+    assert r.agent.q.layers[0].weight.shape[1] == vae.encode_mean(views[:1]).shape[1] + 384
+
+
+def test_er_buffer_holds_the_whole_pretraining_dataset(tiny_set, tiny_dataset):
+    from esc_cli.data import open_dataset
+
+    r = runner(small("er", 2), tiny_set.path)
+    group = open_dataset(tiny_dataset)
+    assert torch.equal(r.pretrain.obs, torch.from_numpy(group["obs"][:]))
+    assert torch.equal(r.pretrain.next_obs, torch.from_numpy(group["next_obs"][:]))
+    assert torch.equal(r.pretrain.action, torch.from_numpy(group["action"][:].astype(np.int64)))
+    mission = "put the green key near the yellow ball"
+    texts = {i: s for s, i in r.texts.index.items()}
+    assert texts[int(r.pretrain.text[0])].startswith(mission + " and I have ")
+    for t in range(40):
+        r.env_step(r.act(t))
+    batch = r.sample()  # 2 x 8 rows of 2,100 + 40: nearly all from the dataset
+    x = batch["input"][..., :147].to(torch.uint8).view(2, -1, 7, 7, 3)
+    rows = {bytes(o.numpy().tobytes()) + bytes([a]) for o, a in
+            zip(r.pretrain.obs, r.pretrain.action.tolist(), strict=True)}
+    found = [bytes(x[i, j].numpy().tobytes()) + bytes([int(batch["action"][i, j])]) in rows
+             for i in range(2) for j in range(x.shape[1])]
+    assert sum(found) >= 12
+    assert batch["reward"][torch.tensor(found).view(2, -1)].abs().sum() == 0
+
+
+# -- the CLI: outputs, bad input, interrupts ------------------------------------------------
+def invoke(*args):
+    return CliRunner().invoke(app, ["finetune", *args])
+
+
+def test_cli_writes_curves_weights_and_config(tmp_path):
+    out = tmp_path / "run"
+    result = invoke("--task", "put-near", "--method", "dqn-no-text", "--seeds", "2",
+                    "--steps", "300", "--eval-every", "150", "--eval-episodes", "2",
+                    "--seed", "4", "--hp", "learning_starts=50", "--hp", "hidden=16,16",
+                    "--out", str(out), "--json")
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["kind"] == "run"
+    config = manifest["config"]
+    assert (config["method"], config["task"], config["text_dim"]) == ("dqn-no-text",
+                                                                       "put-near", 0)
+    assert config["hyper"]["hidden"] == [16, 16]
+    with (out / "curves.csv").open() as file:
+        rows = list(csv.DictReader(file))
+    assert list(rows[0]) == ["seed", "step", "success_rate", "mean_return"]
+    assert [(r["seed"], r["step"]) for r in rows] == [("4", "150"), ("4", "300"),
+                                                      ("5", "150"), ("5", "300")]
+    weights = load_file(str(out / "model.safetensors"))
+    assert weights["q.layers.0.weight"].shape == (2, 147, 16)
+    again = invoke("--task", "put-near", "--method", "dqn-no-text", "--seeds", "2",
+                   "--steps", "300", "--eval-every", "150", "--eval-episodes", "2",
+                   "--seed", "4", "--hp", "learning_starts=50", "--hp", "hidden=16,16",
+                   "--out", str(out))
+    assert again.exit_code == 0 and "skipped" in again.output
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--task", "nope", "--method", "dqn"], "known tasks: goal, pickup-grey-box, put-near"),
+    (["--task", "goal", "--method", "ppo"], "known methods: dqn-embodied, dqn, er"),
+    (["--task", "goal", "--method", "dqn-embodied"], "needs --set"),
+    (["--task", "goal", "--method", "er"], "needs --set"),
+    (["--task", "goal", "--method", "dqn-vae"], "needs --set"),
+    (["--task", "goal", "--method", "dqn", "--seeds", "0"], "--seeds 0"),
+    (["--task", "goal", "--method", "dqn", "--hp", "lr=1"], "not a hyperparameter"),
+    (["--task", "goal", "--method", "dqn", "--hp", "batch_size=big"], "expected a int"),
+])
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, args, message):
+    out = tmp_path / "run"
+    result = invoke(*args, "--steps", "10", "--out", str(out))
+    assert result.exit_code == 2
+    assert message in result.output and "Traceback" not in result.output
+    assert len(result.output.strip().splitlines()) == 1
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def test_an_artifact_of_the_wrong_kind_is_refused(tmp_path, tiny_dataset):
+    out = tmp_path / "run"
+    result = invoke("--task", "goal", "--method", "er", "--set", str(tiny_dataset.path),
+                    "--steps", "10", "--out", str(out))
+    assert result.exit_code == 2 and "is a dataset artifact, but a set artifact" in result.output
+    assert not out.exists()
+
+
+def test_interrupt_leaves_nothing_that_looks_complete(tmp_path, monkeypatch):
+    def interrupted(runner, on_eval=None, on_step=None):
+        runner.env_step(runner.act(0))
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ft, "train", interrupted)
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        ft.finetune(small("dqn-no-text", 1), out=out, quiet=True)
+    assert not out.exists() and not list(tmp_path.iterdir())
