@@ -165,9 +165,32 @@ def train_sf(
 
 @app.command("build-set")
 @user_errors
-def build_set() -> None:
+def build_set(
+    dataset: Annotated[Path, typer.Option(help="A dataset artifact (esc collect).")],
+    sf: Annotated[Path, typer.Option(help="An sf artifact trained on that dataset.")],
+    k: Annotated[int, typer.Option(help="N, the number of prototypes.")] = 10_000,
+    fit_samples: Annotated[int, typer.Option(
+        help="Samples the clustering is fitted on, spread over all domains (0: all, at most "
+             "1,000,000); every sample is assigned afterwards.")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of the k-means start.")] = 0,
+    max_iter: Annotated[int, typer.Option(help="Lloyd updates at most.")] = 50,
+    tol: Annotated[float, typer.Option(help="Stop when inertia improves by less than this "
+                                            "fraction.")] = 1e-3,
+    init: Annotated[str, typer.Option(help="Start: auto (k-means++ while cheap, else random "
+                                           "pairs by count), k-means++ or random.")] = "auto",
+    device: Device = "cpu",
+    out: Out = None,
+    force: Force = False,
+    as_json: Json = False,
+) -> None:
     """Cluster successor features into the embodied set of prototypes (Algorithm 1)."""
-    not_built("build-set")
+    from esc_cli import embodied_set as stage
+
+    config = stage.BuildSetConfig(k=k, fit_samples=fit_samples, seed=seed, max_iter=max_iter,
+                                  tol=tol, init=init)
+    artifact, skipped = stage.build_set(config, dataset, sf, out=out, device=device,
+                                        force=force, quiet=as_json)
+    report(artifact, as_json, skipped)
 
 
 @app.command()
