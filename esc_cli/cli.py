@@ -137,7 +137,10 @@ def train_sf(
     lambda_l: Annotated[float, typer.Option(help="Weight of the JSD MI lower bound.")] = 1.0,
     steps: Annotated[int, typer.Option(help="Gradient steps.")] = 3000,
     batch_size: Annotated[int, typer.Option(help="Samples per mini-batch.")] = 256,
-    lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 3e-4,
+    lr: Annotated[float, typer.Option(help="Adam learning rate of psi.")] = 3e-4,
+    head_lr: Annotated[float, typer.Option(help="Learning rate of q(Y|psi) and T(x, psi).")] = (
+        1e-3
+    ),
     tau: Annotated[float, typer.Option(help="Polyak rate of the target network.")] = 0.01,
     hidden: Annotated[int, typer.Option(help="Width of the psi MLP layers.")] = 256,
     holdout: Annotated[float, typer.Option(help="Held-out fraction of each domain.")] = 0.1,
@@ -154,7 +157,8 @@ def train_sf(
     from esc_cli import sf as stage
 
     config = stage.SFConfig(gamma=gamma, lambda_u=lambda_u, lambda_l=lambda_l, steps=steps,
-                            batch_size=batch_size, lr=lr, tau=tau, hidden=hidden,
+                            batch_size=batch_size, lr=lr, head_lr=head_lr, tau=tau,
+                            hidden=hidden,
                             holdout=holdout, seed=seed)
     artifact, skipped = stage.train_sf(
         config, dataset, vae, out=out, device=device, checkpoint_every=checkpoint_every,

@@ -76,7 +76,8 @@ def iter_batches(group: zarr.Group, batch_size: int, start: int = 0, stop: int |
     may be shorter). Reads one chunk-aligned block at a time, so memory stays bounded."""
     fields = tuple(fields or group.array_keys())
     stop = group[fields[0]].shape[0] if stop is None else stop
-    block = max(group[fields[0]].chunks[0], batch_size)
+    chunk = group[fields[0]].chunks[0]
+    block = chunk * -(-batch_size // chunk)  # whole chunks, at least one batch
     carry: dict | None = None
     pos = start
     while pos < stop:

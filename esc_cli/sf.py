@@ -71,6 +71,7 @@ class SFConfig:
     steps: int = 3000
     batch_size: int = 256
     lr: float = 3e-4
+    head_lr: float = 1e-3  # learning rate of the domain classifier and the discriminator
     hidden: int = 256
     head_hidden: int = 128  # width of the domain classifier and the discriminator
     tau: float = 0.01  # Polyak rate of the target network
@@ -93,6 +94,8 @@ class SFConfig:
                                "or more")
         if not self.lr > 0:
             raise EscError(f"--lr {self.lr}: must be positive")
+        if not self.head_lr > 0:
+            raise EscError(f"--head-lr {self.head_lr}: must be positive")
         if not 0 < self.tau <= 1:
             raise EscError(f"--tau {self.tau}: must be in (0, 1]")
         if not 0 < self.holdout < 1:
@@ -300,8 +303,11 @@ def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path 
                   discriminator=JSDDiscriminator(latent_dim, config.head_hidden).to(dev))
     trained_nets = {"sf": heads.sf, "classifier": heads.classifier,
                     "discriminator": heads.discriminator}
-    optimizer = torch.optim.Adam([p for m in trained_nets.values() for p in m.parameters()],
-                                 lr=config.lr)
+    optimizer = torch.optim.Adam([
+        {"params": heads.sf.parameters(), "lr": config.lr},
+        {"params": [*heads.classifier.parameters(), *heads.discriminator.parameters()],
+         "lr": config.head_lr},
+    ])
     shuffle_gen = torch.Generator().manual_seed(config.seed)
     step = 0
     if can_resume and checkpoint.is_file():
