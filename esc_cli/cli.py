@@ -44,11 +44,6 @@ def user_errors(fn):
     return wrapper
 
 
-def not_built(stage: str) -> None:
-    console.print(f"[red]error:[/red] esc {stage} is not built yet (see the open issues)")
-    raise typer.Exit(2)
-
-
 @app.command()
 @user_errors
 def info(
@@ -285,9 +280,20 @@ def eval_(
 
 @app.command()
 @user_errors
-def pipeline() -> None:
+def pipeline(
+    scale: Annotated[str, typer.Option(help="smoke (tests, ~1 min), small (~15-20 min on "
+                                       "2 cores) or paper (the paper's sizes).")] = "small",
+    task: Annotated[str, typer.Option(help="Downstream task of the finetune runs.")] = "put-near",
+    out: Annotated[Path | None, typer.Option(help="Directory of the stages' artifacts "
+                                             "(default: artifacts/pipeline-<scale>).")] = None,
+    workers: Annotated[int, typer.Option(help="Collect's worker processes (0: all cores).")] = 0,
+    device: Device = "cpu",
+) -> None:
     """Run the whole chain, collect to eval, reusing finished stages."""
-    not_built("pipeline")
+    from esc_cli import pipeline as stage
+
+    stage.pipeline(scale, task=task, out=out, workers=workers or os.cpu_count() or 1,
+                   device=device)
 
 
 def main() -> None:
