@@ -473,14 +473,17 @@ class Runner:
         h = self.hyper
         eps = linear_schedule(h.start_e, h.end_e, max(1, int(h.exploration_fraction *
                                                               self.config.steps)), t)
-        obs_ids = torch.from_numpy(self.views.ids(self.obs))[:, None]  # (N, 1)
-        text_ids = torch.from_numpy(self._text_ids(self.text))[:, None]
+        self.obs_ids, self.text_ids = self.views.ids(self.obs), self._text_ids(self.text)  # (N,)
+        obs_ids = torch.from_numpy(self.obs_ids)[:, None]  # (N, 1)
+        text_ids = torch.from_numpy(self.text_ids)[:, None]
         q = self.agent.q(self.agent.inputs(None, obs_ids, text_ids))  # (N, 1, 6)
         greedy = q[:, 0].argmax(dim=-1).numpy()
         return np.where(self.coin[:, t] < eps, self.random_action[:, t], greedy)
 
     def env_step(self, actions: np.ndarray) -> None:
-        """Step every seed's env, store the transitions, reset the envs that ended."""
+        """Step every seed's env, store the transitions, reset the envs that ended.
+
+        Follows :meth:`act`, which looked up the current views' and texts' ids."""
         n = len(self.envs)
         next_obs = np.empty_like(self.obs)  # x' of the transitions
         obs_after = np.empty_like(self.obs)  # x of the next step (a reset view if it ended)
@@ -492,9 +495,9 @@ class Runner:
             if term or trunc:
                 view, text = env.reset()
             obs_after[i], text_after[i] = view, text
-        self.replay.add(obs=self.views.ids(self.obs), next_obs=self.views.ids(next_obs),
-                        action=actions, reward=rewards, terminated=terminated,
-                        text=self._text_ids(self.text), next_text=self._text_ids(next_text))
+        self.replay.add(obs=self.obs_ids, next_obs=self.views.ids(next_obs), action=actions,
+                        reward=rewards, terminated=terminated, text=self.text_ids,
+                        next_text=self._text_ids(next_text))
         self.obs, self.text = obs_after, text_after
 
     def sample(self) -> dict:

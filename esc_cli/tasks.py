@@ -23,6 +23,7 @@ episode just ended in success. MiniGrid's ``done`` action is never offered.
 
 from __future__ import annotations
 
+import types
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -257,13 +258,57 @@ def make_minigrid_env(spec: TaskSpec) -> MiniGridEnv:
 class RegisteredTask:
     """A registered MiniGrid / BabyAI id with its own reward and mission string."""
 
-    def __init__(self, env_id: str):
+    def __init__(self, env_id: str, fast_obs: bool = True):
         _check_registered(env_id)
         self.wrapped = gym.make(env_id)
         self.env = self.wrapped.unwrapped
         if self.env.agent_view_size != VIEW:
             raise EscError(f"--task {env_id}: has a {self.env.agent_view_size}x"
                            f"{self.env.agent_view_size} view; the pre-trained pieces need 7x7")
+        if fast_obs:
+            track_grid_changes(self.env)
+
+
+def track_grid_changes(env: MiniGridEnv) -> None:
+    """Give any MiniGrid env the cached fast view, made safe for grids that change anywhere.
+
+    The cached encoding is refreshed for the cell in front of the agent (pick-up, drop,
+    toggle) and for every cell written through ``grid.set`` since the last view (moving
+    obstacles, objects an env places during an episode); a new grid is encoded in full.
+    The tests check it byte for byte against ``MiniGridEnv.gen_obs`` on several ids.
+    """
+    env.fast_obs, env._cached_grid, env._dirty = True, None, set()
+    if env.see_through_walls:  # every cell, padding too, counts as see-behind: all visible
+
+        def encode_all() -> None:
+            DomainEnv._encode_all(env)
+            env._see[:] = True
+
+        def encode_cell(i: int, j: int) -> None:
+            DomainEnv._encode_cell(env, i, j)
+            env._see[i + VIEW - 1, j + VIEW - 1] = True
+
+        env._encode_all, env._encode_cell = encode_all, encode_cell
+    else:
+        env._encode_all = types.MethodType(DomainEnv._encode_all, env)
+        env._encode_cell = types.MethodType(DomainEnv._encode_cell, env)
+
+    def gen_obs():
+        if env._cached_grid is env.grid:
+            for i, j in env._dirty:
+                env._encode_cell(i, j)
+        else:  # a new grid (reset): watch its writes from now on
+            plain_set, dirty = env.grid.set, env._dirty
+
+            def set_and_mark(i, j, v):
+                plain_set(i, j, v)
+                dirty.add((i, j))
+
+            env.grid.set = set_and_mark
+        env._dirty.clear()
+        return DomainEnv.gen_obs(env)  # full encode on a new grid, else the front cell
+
+    env.gen_obs = gen_obs
 
 
 class TaskEnv:

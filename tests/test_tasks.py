@@ -32,6 +32,20 @@ def test_fast_view_is_minigrids_view_byte_for_byte(name):
             view, _ = env.reset()
 
 
+@pytest.mark.parametrize("env_id", ["MiniGrid-Dynamic-Obstacles-5x5-v0", "MiniGrid-DoorKey-5x5-v0",
+                                    "MiniGrid-Fetch-5x5-N2-v0", "BabyAI-GoToLocal-v0"])
+def test_registered_ids_get_an_exact_fast_view(env_id):
+    """Moving obstacles, doors, see-through-walls envs: the tracked cache stays exact."""
+    env = TaskEnv(resolve_task(env_id))
+    rng = np.random.default_rng(0)
+    view, _ = env.reset(seed=1)
+    for _ in range(300):
+        assert np.array_equal(view, MiniGridEnv.gen_obs(env.env)["image"])
+        view, _, _, term, trunc, _ = env.step(int(rng.integers(6)))
+        if term or trunc:
+            view, _ = env.reset()
+
+
 def scripted_put_near() -> PutNearEnv:
     """A 6x6 put-near with known positions: agent (1,2) facing east, key (2,2), ball (4,3)."""
     env = PutNearEnv(size=6, boxes=1)

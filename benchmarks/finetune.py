@@ -1,0 +1,125 @@
+"""Finetune's side-by-side seeds against a plain one-seed CleanRL-style DQN loop.
+
+    python benchmarks/finetune.py [--steps 5000] [--seeds 16] [--task MiniGrid-Empty-8x8-v0]
+
+Times, in one process and one torch thread each:
+- ``plain``: the reference, a DQN loop as CleanRL writes it (nn.Sequential MLP 147->128->128
+  ->6, batch 32, numpy replay, MiniGrid's own env and view), one seed;
+- ``esc 1`` and ``esc N``: esc finetune's loop (dqn-no-text with the same network, batch and
+  update rate) with 1 and N seeds side by side;
+for training every env step and every 4th. Env steps/s count every seed's steps; the goal
+is N = 16 seeds in at most 4x the wall time of one. ``--put-near`` adds the defaults of
+``esc finetune --task put-near --method dqn`` (text, MLP 2x256, batch 64, every 2nd step).
+Evaluation is not timed (one 1-episode evaluation at the end, subtracted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import time
+
+import gymnasium as gym
+import minigrid  # noqa: F401  (registers the MiniGrid ids)
+import numpy as np
+import torch
+from torch import nn
+
+from esc_cli import finetune as ft
+from esc_cli.tasks import resolve_task
+
+
+def plain_dqn(task: str, steps: int, train_frequency: int, seed: int = 0) -> float:
+    """Env steps/s of a plain CleanRL-style DQN on one seed (the reference)."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    env = gym.make(task)
+    q = nn.Sequential(nn.Linear(147, 128), nn.ReLU(), nn.Linear(128, 128), nn.ReLU(),
+                      nn.Linear(128, 6))
+    target = nn.Sequential(*[type(m)(*m.weight.shape[::-1]) if isinstance(m, nn.Linear) else m
+                             for m in q])
+    target.load_state_dict(q.state_dict())
+    opt = torch.optim.Adam(q.parameters(), lr=2.5e-4)
+    size = min(100_000, steps)
+    obs_buf = np.zeros((size, 147), np.float32)
+    next_buf = np.zeros((size, 147), np.float32)
+    act_buf = np.zeros(size, np.int64)
+    rew_buf = np.zeros(size, np.float32)
+    done_buf = np.zeros(size, np.float32)
+    obs, _ = env.reset(seed=seed)
+    x = obs["image"].reshape(-1).astype(np.float32)
+    start = time.perf_counter()
+    for global_step in range(steps):
+        epsilon = max(1.0 - 0.95 * global_step / (0.4 * steps), 0.05)
+        if random.random() < epsilon:
+            action = random.randrange(6)
+        else:
+            with torch.no_grad():
+                action = int(q(torch.from_numpy(x)).argmax())
+        obs, reward, terminated, truncated, _ = env.step(action)
+        next_x = obs["image"].reshape(-1).astype(np.float32)
+        i = global_step % size
+        obs_buf[i], next_buf[i], act_buf[i], rew_buf[i], done_buf[i] = (
+            x, next_x, action, reward, terminated)
+        x = next_x
+        if terminated or truncated:
+            obs, _ = env.reset()
+            x = obs["image"].reshape(-1).astype(np.float32)
+        if global_step >= 1000 and global_step % train_frequency == 0:
+            idx = np.random.randint(0, min(global_step + 1, size), 32)
+            with torch.no_grad():
+                target_max = target(torch.from_numpy(next_buf[idx])).max(dim=1).values
+                td_target = torch.from_numpy(rew_buf[idx]) + 0.99 * target_max * (
+                    1 - torch.from_numpy(done_buf[idx]))
+            old_val = q(torch.from_numpy(obs_buf[idx])).gather(
+                1, torch.from_numpy(act_buf[idx])[:, None]).squeeze()
+            loss = nn.functional.mse_loss(td_target, old_val)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        if global_step % 1000 == 0:
+            target.load_state_dict(q.state_dict())
+    return steps / (time.perf_counter() - start)
+
+
+def esc_run(task: str, method: str, seeds: int, steps: int, hyper: dict) -> tuple[float, float]:
+    """(wall seconds of training, env steps/s over all seeds) of esc finetune's loop."""
+    config = ft.FinetuneConfig(task=task, method=method, seeds=seeds, steps=steps,
+                               eval_every=steps, eval_episodes=1, hyper=hyper)
+    runner = ft.Runner(config, resolve_task(task), ft.make_hyper(method, hyper), ft.Pretrained())
+    _, metrics = ft.train(runner)
+    seconds = metrics["seconds"] - metrics["eval_seconds"]
+    return seconds, metrics["env_steps_per_s"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=5000)
+    parser.add_argument("--seeds", type=int, default=16)
+    parser.add_argument("--task", default="MiniGrid-Empty-8x8-v0")
+    parser.add_argument("--put-near", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    results = []
+    small = {"hidden": (128, 128), "batch_size": 32, "learning_starts": 1000}
+    cases = [(args.task, "dqn-no-text", {**small, "train_frequency": f}, f) for f in (1, 4)]
+    if args.put_near:
+        cases.append(("put-near", "dqn", {}, ft.DQNHyper().train_frequency))
+    for task, method, hyper, every in cases:
+        row = {"task": task, "method": method, "train_every": every, "steps": args.steps}
+        if task == args.task:
+            row["plain_steps_per_s"] = round(plain_dqn(task, args.steps, every), 1)
+        one_s, one_rate = esc_run(task, method, 1, args.steps, hyper)
+        many_s, many_rate = esc_run(task, method, args.seeds, args.steps, hyper)
+        row.update({"esc_1_seed_steps_per_s": round(one_rate, 1),
+                    f"esc_{args.seeds}_seeds_steps_per_s": round(many_rate, 1),
+                    "esc_1_seed_s": round(one_s, 2), f"esc_{args.seeds}_seeds_s": round(many_s, 2),
+                    "wall_ratio": round(many_s / one_s, 2)})
+        results.append(row)
+        print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
