@@ -9,7 +9,9 @@ Times, in one process and one torch thread each:
   update rate) with 1 and N seeds side by side;
 for training every env step and every 4th. Env steps/s count every seed's steps; the goal
 is N = 16 seeds in at most 4x the wall time of one. ``--put-near`` adds the defaults of
-``esc finetune --task put-near --method dqn`` (text, MLP 2x256, batch 64, every 2nd step).
+``esc finetune --task put-near --method dqn`` (text, MLP 2x256, batch 64, every 2nd step),
+and ``--set PATH`` the same for ``dqn-embodied`` on that set (its per-view projections
+cached and batched across seeds).
 Evaluation is not timed (one 1-episode evaluation at the end, subtracted).
 """
 
@@ -84,11 +86,13 @@ def plain_dqn(task: str, steps: int, train_frequency: int, seed: int = 0) -> flo
     return steps / (time.perf_counter() - start)
 
 
-def esc_run(task: str, method: str, seeds: int, steps: int, hyper: dict) -> tuple[float, float]:
+def esc_run(task: str, method: str, seeds: int, steps: int, hyper: dict,
+            set_path: str | None = None) -> tuple[float, float]:
     """(wall seconds of training, env steps/s over all seeds) of esc finetune's loop."""
     config = ft.FinetuneConfig(task=task, method=method, seeds=seeds, steps=steps,
                                eval_every=steps, eval_episodes=1, hyper=hyper)
-    runner = ft.Runner(config, resolve_task(task), ft.make_hyper(method, hyper), ft.Pretrained())
+    runner = ft.Runner(config, resolve_task(task), ft.make_hyper(method, hyper),
+                       ft.open_pretrained(method, set_path))
     _, metrics = ft.train(runner)
     seconds = metrics["seconds"] - metrics["eval_seconds"]
     return seconds, metrics["env_steps_per_s"]
@@ -100,6 +104,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=16)
     parser.add_argument("--task", default="MiniGrid-Empty-8x8-v0")
     parser.add_argument("--put-near", action="store_true")
+    parser.add_argument("--set", default=None, help="a set artifact: also time dqn-embodied")
     args = parser.parse_args()
     torch.set_num_threads(1)
     results = []
@@ -107,12 +112,14 @@ def main() -> None:
     cases = [(args.task, "dqn-no-text", {**small, "train_frequency": f}, f) for f in (1, 4)]
     if args.put_near:
         cases.append(("put-near", "dqn", {}, ft.DQNHyper().train_frequency))
+    if args.set:
+        cases.append(("put-near", "dqn-embodied", {}, ft.EmbodiedHyper().train_frequency))
     for task, method, hyper, every in cases:
         row = {"task": task, "method": method, "train_every": every, "steps": args.steps}
         if task == args.task:
             row["plain_steps_per_s"] = round(plain_dqn(task, args.steps, every), 1)
-        one_s, one_rate = esc_run(task, method, 1, args.steps, hyper)
-        many_s, many_rate = esc_run(task, method, args.seeds, args.steps, hyper)
+        one_s, one_rate = esc_run(task, method, 1, args.steps, hyper, args.set)
+        many_s, many_rate = esc_run(task, method, args.seeds, args.steps, hyper, args.set)
         row.update({"esc_1_seed_steps_per_s": round(one_rate, 1),
                     f"esc_{args.seeds}_seeds_steps_per_s": round(many_rate, 1),
                     "esc_1_seed_s": round(one_s, 2), f"esc_{args.seeds}_seeds_s": round(many_s, 2),

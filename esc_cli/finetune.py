@@ -11,7 +11,7 @@ weights, buffer, exploration and env seeds, so its curve is the same alone or am
 
 Views are stored once in a shared :class:`ViewTable` (distinct 7x7x3 views -> row id) and
 buffers hold row ids. Frozen per-view features (phi_VAE(x), and the 6 nearest prototypes
-Pi(x, a) of dqn-embodied) are computed once per distinct view, in fixed blocks of 64 rows,
+Pi(x, a) of dqn-embodied) are computed once per distinct view, in fixed blocks of 8 views,
 so a value never depends on which other views were new at the same step; likewise each
 distinct text is embedded once (:class:`esc_cli.text.TextTable`).
 """
@@ -38,7 +38,7 @@ from esc_cli.text import TEXT_DIM, TextTable
 METHODS = ("dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text")
 NEEDS_SET = ("dqn-embodied", "er", "dqn-vae")
 CURVE_COLUMNS = ("seed", "step", "success_rate", "mean_return")
-FEATURE_BLOCK = 64  # rows per frozen-network call: fixed, so results never depend on batching
+FEATURE_BLOCK = 8  # views per frozen-network call: fixed, so values never depend on batching
 
 
 # -- hyperparameters: one dataclass per method ----------------------------------------------
