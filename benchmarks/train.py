@@ -52,8 +52,11 @@ def main() -> None:
     train, _ = split(ds.config["domains"], ds.config["samples_per_domain"], 0.1)
     n_domains = ds.config["domains"]
 
-    loader_iter = iter(RandomBatches(group, train, B, FIELDS, seed=0))
-    loader_rate = rate(lambda: next(loader_iter), args.steps * 5, B)
+    # the loader over several shuffle buffers, so reading and decompression are counted
+    loader = RandomBatches(group, train, B, FIELDS, seed=0)
+    loader_batches = max(args.steps * 5, 4 * loader.buffer_rows // B)
+    loader_iter = iter(loader)
+    loader_rate = rate(lambda: next(loader_iter), loader_batches, B)
     loader_iter.close()
 
     batch = to_tensor(next(iter(RandomBatches(group, train, B, FIELDS, seed=1))), "cpu")
@@ -97,6 +100,7 @@ def main() -> None:
     print(f"{'':<18}{'samples/s':>12}")
     for name, value in rows.items():
         print(f"{name:<18}{value:>12,.0f}")
+    print(f"(loader: {loader_batches:,} batches, {loader.rows_read:,} rows read from zarr)")
     print(json.dumps({k: round(v, 1) for k, v in rows.items()}))
 
 
