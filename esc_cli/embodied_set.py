@@ -156,6 +156,7 @@ def kmeans(points: torch.Tensor, weights: torch.Tensor, k: int, seed: int = 0,
         raise ValueError(f"k={k} must be between 1 and the {n} points")
     points = points.float().contiguous()  # (n, d)
     w = weights.to(points.device, torch.float64)  # (n,)
+    weighted = points.double() * w[:, None]  # (n, d): each point times its weight
     centres, init = initial_centres(points, weights, k, seed, init)  # (K, d)
     history: list[float] = []
     iterations = 0
@@ -171,7 +172,7 @@ def kmeans(points: torch.Tensor, weights: torch.Tensor, k: int, seed: int = 0,
                                 init)
         # the weighted mean of each cluster: (K, d) sums and (K,) weights, in float64
         sums = torch.zeros(k, points.shape[1], dtype=torch.float64, device=points.device)
-        sums.index_add_(0, labels, points.double() * w[:, None])
+        sums.index_add_(0, labels, weighted)
         mass = torch.zeros(k, dtype=torch.float64, device=points.device).index_add_(0, labels, w)
         empty = mass == 0
         centres = (sums / mass.clamp_min(1e-300)[:, None]).float()
