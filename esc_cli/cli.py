@@ -286,7 +286,8 @@ def pipeline(
     task: Annotated[str, typer.Option(help="Downstream task of the finetune runs.")] = "put-near",
     out: Annotated[Path | None, typer.Option(help="Directory of the stages' artifacts "
                                              "(default: artifacts/pipeline-<scale>).")] = None,
-    workers: Annotated[int, typer.Option(help="Collect's worker processes (0: all cores).")] = 0,
+    workers: Annotated[int, typer.Option(help="Processes for collect, and finetune methods "
+                                         "trained at once (0: all cores).")] = 0,
     device: Device = "cpu",
 ) -> None:
     """Run the whole chain, collect to eval, reusing finished stages."""

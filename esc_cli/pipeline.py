@@ -8,7 +8,9 @@ live in :data:`SCALES`, each with the reason it is that size.
 
 from __future__ import annotations
 
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +35,7 @@ class Scale:
     eval_every: int
     eval_episodes: int
     task_options: dict = field(default_factory=dict)  # room size, boxes, episode length
+    hyper: dict = field(default_factory=dict)  # the same overrides for every method
 
 
 SCALES: dict[str, Scale] = {
@@ -95,9 +98,45 @@ def _stage(name: str, run) -> Artifact:
     return artifact
 
 
+def _finetune_job(config: FinetuneConfig, set_path: Path, out: Path) -> tuple[Artifact, bool]:
+    return finetune(config, set_path=set_path, out=out, quiet=True, threads=1)
+
+
+def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path, workers: int,
+                  quiet: bool) -> list[Artifact]:
+    """The finetune runs, one after another, or ``workers`` methods at a time.
+
+    In parallel each method trains in its own process with one torch thread (the runs are
+    the same numbers either way: each depends only on its config and seeds).
+    """
+    if workers <= 1:
+        return [_stage(f"finetune {c.method}", lambda c=c: finetune(
+            c, set_path=set_path, out=runs_dir / c.method, quiet=quiet)) for c in configs]
+    console.rule(f"[bold]finetune: {len(configs)} methods, {workers} at a time")
+    start = time.perf_counter()
+    runs: dict[str, Artifact] = {}
+    context = multiprocessing.get_context("spawn")  # torch and fork do not mix
+    with ProcessPoolExecutor(max_workers=min(workers, len(configs)), mp_context=context) as pool:
+        jobs = {pool.submit(_finetune_job, c, set_path, runs_dir / c.method): c.method
+                for c in configs}
+        for job in as_completed(jobs):
+            artifact, skipped = job.result()
+            method = jobs[job]
+            runs[method] = artifact
+            what = "reused" if skipped else f"done at {time.perf_counter() - start:.1f} s"
+            success = artifact.metrics.get("final_success_mean")
+            tail = f", final success {success:.2f}" if success is not None else ""
+            console.print(f"[green]finetune {method}[/green] {what}: {artifact.path} "
+                          f"({artifact.id[:12]}){tail}")
+    return [runs[c.method] for c in configs]
+
+
 def pipeline(scale: str, task: str = "put-near", out: Path | None = None, workers: int = 1,
              device: str = "cpu", quiet: bool = False) -> Artifact:
-    """Run the whole chain at ``scale``; returns the report artifact."""
+    """Run the whole chain at ``scale``; returns the report artifact.
+
+    ``workers``: collect's processes, and how many finetune methods train at once.
+    """
     if scale not in SCALES:
         raise EscError(f"--scale {scale}: unknown; choose one of {', '.join(SCALES)}")
     s = SCALES[scale]
@@ -109,18 +148,20 @@ def pipeline(scale: str, task: str = "put-near", out: Path | None = None, worker
     dataset = _stage("collect", lambda: collect(s.collect, workers=workers, out=root / "dataset",
                                                 quiet=quiet))
     vae = _stage("train-vae", lambda: train_vae(s.vae, dataset.path, out=root / "vae",
-                                                device=device, resume=True, quiet=quiet))
+                                                device=device, resume=True, quiet=quiet,
+                                                threads=1))
     sf = _stage("train-sf", lambda: train_sf(s.sf, dataset.path, vae.path, out=root / "sf",
-                                             device=device, resume=True, quiet=quiet))
+                                             device=device, resume=True, quiet=quiet,
+                                             threads=1))
     embodied_set = _stage("build-set", lambda: build_set(
         s.build_set, dataset.path, sf.path, out=root / "set", device=device, quiet=quiet))
-    runs = []
-    for method in METHODS:
-        config = FinetuneConfig(task=task, method=method, seeds=s.seeds, steps=s.steps,
-                                eval_every=s.eval_every, eval_episodes=s.eval_episodes,
-                                **task_options)
-        runs.append(_stage(f"finetune {method}", lambda c=config: finetune(
-            c, set_path=embodied_set.path, out=root / "runs" / c.method, quiet=quiet)))
+    configs = [
+        FinetuneConfig(task=task, method=method, seeds=s.seeds, steps=s.steps,
+                       eval_every=s.eval_every, eval_episodes=s.eval_episodes,
+                       hyper=s.hyper, **task_options)
+        for method in METHODS
+    ]
+    runs = _finetune_all(configs, embodied_set.path, root / "runs", workers, quiet)
     report = _stage("eval", lambda: evaluate(EvalConfig(), [r.path for r in runs],
                                              out=root / "report"))
     summary = read_summary(report)
