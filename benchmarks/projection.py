@@ -58,7 +58,7 @@ def main() -> None:
               f"call); torch.cdist+argmin {ref:>12,.0f}/s", flush=True)
     psi = torch.randn(65536, args.d, generator=gen).to(dev)
     default = projection_module.BLOCK_ROWS
-    for rows in (256, 1024, 4096, 16384):
+    for rows in (64, 128, 256, 512, 1024, 4096):
         projection_module.BLOCK_ROWS = rows
         r = rate(lambda: projection.nearest_index(psi), len(psi), args.seconds, sync)
         results["block_rows"][rows] = round(r)

@@ -14,6 +14,8 @@ from __future__ import annotations
 import torch
 
 BLOCK_ROWS = 4096  # rows of ψ per distance block: 4096 x 10,000 float32 = 164 MB at most
+# (on an idle machine 256-row blocks ran large batches ~2.5x faster, but under load, with
+# other processes on the cores, they ran 1.5-3x slower: benchmarks/projection.py)
 
 
 class Projection:
