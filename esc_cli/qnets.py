@@ -9,9 +9,10 @@ Each slice is initialised from its own seed (like ``nn.Linear``'s default), so s
 starts from the same weights whatever N.
 
 One CPU subtlety: a batched matmul with a single row per matrix (B = 1) takes another
-kernel path whose rounding depends on N; with B >= 2 the result for a slice is bitwise the
-same as alone (checked by tests/test_finetune.py). Acting uses B = 1, so a lone row is
-padded to two before the matmul.
+kernel path whose rounding depends on N; with B >= 2 a slice's forward result is bitwise
+the same as alone. Acting uses B = 1, so a lone row is padded to two before the matmul.
+Some backward kernels still round the last bit differently for another N (~1e-9 on the
+weights); tests/test_finetune.py checks curves exactly and weights to 1e-6.
 """
 
 from __future__ import annotations
