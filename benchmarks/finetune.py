@@ -12,7 +12,9 @@ is N = 16 seeds in at most 4x the wall time of one. ``--put-near`` adds the defa
 ``esc finetune --task put-near --method dqn`` (text, MLP 2x256, batch 64, every 2nd step),
 and ``--set PATH`` the same for ``dqn-embodied`` on that set (its per-view projections
 cached and batched across seeds).
-Evaluation is not timed (one 1-episode evaluation at the end, subtracted).
+Evaluation is not timed (one 1-episode evaluation at the end, subtracted). Each timing is
+the best of ``--repeats`` runs (the machine is shared: the fastest run is the least
+disturbed one).
 """
 
 from __future__ import annotations
@@ -103,6 +105,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--seeds", type=int, default=16)
     parser.add_argument("--task", default="MiniGrid-Empty-8x8-v0")
+    parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--put-near", action="store_true")
     parser.add_argument("--set", default=None, help="a set artifact: also time dqn-embodied")
     args = parser.parse_args()
@@ -116,10 +119,13 @@ def main() -> None:
         cases.append(("put-near", "dqn-embodied", {}, ft.EmbodiedHyper().train_frequency))
     for task, method, hyper, every in cases:
         row = {"task": task, "method": method, "train_every": every, "steps": args.steps}
-        if task == args.task:
-            row["plain_steps_per_s"] = round(plain_dqn(task, args.steps, every), 1)
-        one_s, one_rate = esc_run(task, method, 1, args.steps, hyper, args.set)
-        many_s, many_rate = esc_run(task, method, args.seeds, args.steps, hyper, args.set)
+        if task == args.task:  # the fastest repeat of each: the least disturbed
+            row["plain_steps_per_s"] = round(max(plain_dqn(task, args.steps, every)
+                                                 for _ in range(args.repeats)), 1)
+        one_s, one_rate = min(esc_run(task, method, 1, args.steps, hyper, args.set)
+                              for _ in range(args.repeats))
+        many_s, many_rate = min(esc_run(task, method, args.seeds, args.steps, hyper, args.set)
+                                for _ in range(args.repeats))
         row.update({"esc_1_seed_steps_per_s": round(one_rate, 1),
                     f"esc_{args.seeds}_seeds_steps_per_s": round(many_rate, 1),
                     "esc_1_seed_s": round(one_s, 2), f"esc_{args.seeds}_seeds_s": round(many_s, 2),

@@ -39,7 +39,7 @@ class BatchedLinear(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (N, B, in) -> (N, B, out)
         if x.shape[1] == 1:  # keep the B >= 2 kernel path: bitwise the same for any N
-            return torch.baddbmm(self.bias, x.expand(-1, 2, -1), self.weight)[:, :1]
+            return torch.baddbmm(self.bias, x.repeat(1, 2, 1), self.weight)[:, :1]
         return torch.baddbmm(self.bias, x, self.weight)
 
 
