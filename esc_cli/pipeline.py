@@ -55,20 +55,23 @@ SCALES: dict[str, Scale] = {
     ),
     # small: about 15-20 minutes on 2 cores. All 15 layouts x 2 placements (30 domains) x
     # 10,000 samples keeps pre-training to a few minutes yet covers every layout; K = 1,000
-    # prototypes for 300k samples (~3.5k distinct views per domain). Downstream: put-near
-    # in a 6x6 room with 1 box, where DESIGN.md measured DQN crossing 50 % greedy success
-    # after 70k-150k steps; 100k steps, 8 seeds and 30 evaluation episodes every 10k steps
-    # are what fits the time and still gives the curves a visible bootstrap band.
+    # prototypes for 300k samples (~100k distinct (x, a) pairs). Downstream: put-near in a
+    # 6x6 room with 1 box, the smallest room DESIGN.md measured DQN learning in (50 % greedy
+    # success after 70k-150k steps). What fits the rest of the budget is 5 methods x 4 seeds
+    # x 80k steps with an update every 4th step (all methods alike: it halves the update
+    # cost), two methods at a time: enough to see learning start, not to reach the paper's
+    # asymptote, and 4 seeds give wide bootstrap bands. The README says what that shows.
     "small": Scale(
         collect=CollectConfig(domains=30, samples_per_domain=10_000, episode_length=100),
         vae=VAEConfig(steps=3_000),
         sf=SFConfig(steps=3_000),
         build_set=BuildSetConfig(k=1_000),
-        seeds=8,
-        steps=100_000,
+        seeds=4,
+        steps=80_000,
         eval_every=10_000,
-        eval_episodes=30,
+        eval_episodes=20,
         task_options={"room_size": 6, "boxes": 1, "max_episode_steps": 100},
+        hyper={"train_frequency": 4},
     ),
     # paper: Sec. 4-5 of the paper: 150 domains x 1M samples, K = 10,000, 100 seeds,
     # success every 10k steps. The paper gives no step budget for put-near; 300k steps is
