@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
 from esc_cli.console import progress
@@ -48,6 +48,7 @@ from esc_cli.vae import (
     check_runtime,
     dataset_layout,
     eval_ranges,
+    load_trained,
     load_vae,
     read_ranges,
     resolve_device,
@@ -106,20 +107,9 @@ class SFConfig:
 
 def load_sf(sf_artifact: Artifact | str | Path, device: str = "cpu") -> SFNet:
     """The trained psi network of an sf artifact, in eval mode."""
-    if not isinstance(sf_artifact, Artifact):
-        sf_artifact = open_artifact(sf_artifact, kind="sf")
-    if sf_artifact.kind != "sf":
-        raise EscError(f"{sf_artifact.path}: is a {sf_artifact.kind} artifact, not an sf")
-    weights = sf_artifact.path / MODEL_FILE
-    if not weights.is_file():
-        raise EscError(f"{sf_artifact.path}: has no {MODEL_FILE}; the sf artifact is damaged")
-    config = sf_artifact.config
-    model = SFNet(latent_dim=int(config["latent_dim"]), hidden=int(config["hidden"]),
-                  n_actions=int(config.get("n_actions", N_ACTIONS)))
-    try:
-        model.load_state_dict(load_file(str(weights)))
-    except Exception as err:  # noqa: BLE001 - any failure here means damaged weights
-        raise EscError(f"{weights}: cannot load the SF weights ({err})") from None
+    _, model = load_trained(sf_artifact, "sf", lambda config: SFNet(
+        latent_dim=int(config["latent_dim"]), hidden=int(config["hidden"]),
+        n_actions=int(config.get("n_actions", N_ACTIONS))))
     return model.to(device).eval()
 
 

@@ -136,21 +136,27 @@ def to_tensor(batch: dict, device: torch.device) -> dict:
 
 
 # -- loading -------------------------------------------------------------------------------
-def load_vae(vae_artifact: Artifact | str | Path, device: str = "cpu") -> VAE:
-    """The trained VAE of a vae artifact, in eval mode."""
-    if not isinstance(vae_artifact, Artifact):
-        vae_artifact = open_artifact(vae_artifact, kind="vae")
-    if vae_artifact.kind != "vae":
-        raise EscError(f"{vae_artifact.path}: is a {vae_artifact.kind} artifact, not a vae")
-    weights = vae_artifact.path / MODEL_FILE
+def load_trained(artifact: Artifact | str | Path, kind: str, build) -> tuple[Artifact, object]:
+    """Open a trained artifact of ``kind`` and load its weights into ``build(config)``."""
+    if not isinstance(artifact, Artifact):
+        artifact = open_artifact(artifact, kind=kind)
+    if artifact.kind != kind:
+        raise EscError(f"{artifact.path}: is a {artifact.kind} artifact, not a {kind}")
+    weights = artifact.path / MODEL_FILE
     if not weights.is_file():
-        raise EscError(f"{vae_artifact.path}: has no {MODEL_FILE}; the vae artifact is damaged")
-    config = vae_artifact.config
-    model = VAE(latent_dim=int(config["latent_dim"]), hidden=int(config["hidden"]))
+        raise EscError(f"{artifact.path}: has no {MODEL_FILE}; the {kind} artifact is damaged")
+    model = build(artifact.config)
     try:
         model.load_state_dict(load_file(str(weights)))
     except Exception as err:  # noqa: BLE001 - any failure here means damaged weights
-        raise EscError(f"{weights}: cannot load the VAE weights ({err})") from None
+        raise EscError(f"{weights}: cannot load the {kind} weights ({err})") from None
+    return artifact, model
+
+
+def load_vae(vae_artifact: Artifact | str | Path, device: str = "cpu") -> VAE:
+    """The trained VAE of a vae artifact, in eval mode."""
+    _, model = load_trained(vae_artifact, "vae", lambda config: VAE(
+        latent_dim=int(config["latent_dim"]), hidden=int(config["hidden"])))
     return model.to(device).eval()
 
 
