@@ -148,21 +148,79 @@ def make_domains(seed: int, n: int = N_DOMAINS) -> list[dict]:
 _EMPTY = (OBJECT_TO_IDX["empty"], 0, 0)
 _WALL = (OBJECT_TO_IDX["wall"], COLOR_TO_IDX["grey"], 0)
 _PAD = VIEW - 1  # padding around the cached grid so every view slice stays in bounds
+# flat cell order of MiniGrid's view for each agent direction (it rotates left dir + 1 times)
+_ROTATION = [np.rot90(np.arange(VIEW * VIEW).reshape(VIEW, VIEW), -(d + 1)).reshape(-1)
+             for d in range(4)]
+_VISIBLE: dict[bytes, np.ndarray] = {}  # see-behind map (49 bools) -> visibility mask (49,)
+_EMPTY_CELL = np.array(_EMPTY, np.uint8)
 
 
-class DomainEnv(MiniGridEnv):
+class CachedView:
+    """A cached, vectorised equivalent of MiniGrid's ``gen_obs`` for a MiniGridEnv subclass.
+
+    The grid is encoded once per reset; each step re-encodes only the cell in front of the
+    agent, the one pickup, drop and toggle can change. The tests check it byte for byte
+    against ``MiniGridEnv.gen_obs``. Valid for envs whose grid changes nowhere else.
+    """
+
+    def _init_fast_obs(self, fast_obs: bool) -> None:
+        self.fast_obs = fast_obs
+        self._cached_grid = None
+
+    def _encode_all(self) -> None:
+        width, height = self.grid.width, self.grid.height
+        self._enc = np.empty((width + 2 * _PAD, height + 2 * _PAD, 3), dtype=np.uint8)
+        self._enc[:] = _WALL
+        self._see = np.zeros((width + 2 * _PAD, height + 2 * _PAD), dtype=bool)
+        for i in range(width):
+            for j in range(height):
+                self._encode_cell(i, j)
+        self._cached_grid = self.grid
+
+    def _encode_cell(self, i: int, j: int) -> None:
+        cell = self.grid.get(i, j)
+        self._enc[i + _PAD, j + _PAD] = _EMPTY if cell is None else cell.encode()
+        self._see[i + _PAD, j + _PAD] = cell is None or cell.see_behind()
+
+    def gen_obs(self):
+        if not self.fast_obs:
+            return MiniGridEnv.gen_obs(self)
+        return {"image": cached_view(self), "direction": self.agent_dir, "mission": self.mission}
+
+
+def cached_view(env: MiniGridEnv) -> np.ndarray:
+    """The 7x7x3 view from ``env``'s cached encoding: the rotation as one index, the
+    visibility mask memoised per see-behind pattern (a few hundred patterns recur)."""
+    if env._cached_grid is not env.grid:
+        env._encode_all()
+    else:
+        env._encode_cell(*env.front_pos)
+    top_x, top_y, _, _ = env.get_view_exts()
+    x0, y0 = top_x + _PAD, top_y + _PAD
+    window = (slice(x0, x0 + VIEW), slice(y0, y0 + VIEW))
+    order = _ROTATION[env.agent_dir]
+    image = env._enc[window].reshape(VIEW * VIEW, 3)[order]  # (49, 3), MiniGrid's order
+    see = env._see[window].reshape(VIEW * VIEW)[order]  # (49,)
+    key = see.tobytes()
+    visible = _VISIBLE.get(key)
+    if visible is None:
+        visible = _VISIBLE[key] = np.array(
+            visibility(see.reshape(VIEW, VIEW).tolist()), dtype=np.uint8).reshape(-1)
+    image = (image * visible[:, None]).reshape(VIEW, VIEW, 3)
+    image[VIEW // 2, VIEW - 1] = env.carrying.encode() if env.carrying else _EMPTY_CELL
+    return image
+
+
+class DomainEnv(CachedView, MiniGridEnv):
     """One reward-free pre-training domain, rebuilt exactly from its ``spec``.
 
-    The default 7x7x3 egocentric view and 6 actions. ``gen_obs`` is a cached, vectorised
-    equivalent of MiniGrid's (the tests check it byte for byte against
-    ``MiniGridEnv.gen_obs``): the grid is encoded once per reset and only the cell in front
-    of the agent, the one pickup, drop and toggle can change, is re-encoded each step.
+    The default 7x7x3 egocentric view (MiniGrid's, computed by :class:`CachedView`) and
+    6 actions.
     """
 
     def __init__(self, spec: dict, max_steps: int = 100, fast_obs: bool = True, **kwargs):
         self.spec_ = spec
-        self.fast_obs = fast_obs
-        self._cached_grid = None
+        self._init_fast_obs(fast_obs)
         super().__init__(
             mission_space=MissionSpace(mission_func=lambda: "explore"),
             width=spec["width"],
@@ -195,40 +253,6 @@ class DomainEnv(MiniGridEnv):
     def step(self, action):
         obs, _, terminated, truncated, info = super().step(action)
         return obs, 0.0, terminated, truncated, info  # reward-free
-
-    # -- fast observation --------------------------------------------------------------------
-    def _encode_all(self) -> None:
-        width, height = self.grid.width, self.grid.height
-        self._enc = np.empty((width + 2 * _PAD, height + 2 * _PAD, 3), dtype=np.uint8)
-        self._enc[:] = _WALL
-        self._see = np.zeros((width + 2 * _PAD, height + 2 * _PAD), dtype=bool)
-        for i in range(width):
-            for j in range(height):
-                self._encode_cell(i, j)
-        self._cached_grid = self.grid
-
-    def _encode_cell(self, i: int, j: int) -> None:
-        cell = self.grid.get(i, j)
-        self._enc[i + _PAD, j + _PAD] = _EMPTY if cell is None else cell.encode()
-        self._see[i + _PAD, j + _PAD] = cell is None or cell.see_behind()
-
-    def gen_obs(self):
-        if not self.fast_obs:
-            return super().gen_obs()
-        if self._cached_grid is not self.grid:
-            self._encode_all()
-        else:
-            self._encode_cell(*self.front_pos)
-        top_x, top_y, _, _ = self.get_view_exts()
-        x0, y0 = top_x + _PAD, top_y + _PAD
-        window = (slice(x0, x0 + VIEW), slice(y0, y0 + VIEW))
-        turns = -(self.agent_dir + 1)  # MiniGrid rotates left agent_dir + 1 times
-        image = np.rot90(self._enc[window], turns, axes=(0, 1))  # (7, 7, 3)
-        see = np.rot90(self._see[window], turns, axes=(0, 1))  # (7, 7)
-        visible = np.array(visibility(see.tolist()), dtype=bool)
-        image = image * visible[:, :, None]
-        image[VIEW // 2, VIEW - 1] = self.carrying.encode() if self.carrying else _EMPTY
-        return {"image": image, "direction": self.agent_dir, "mission": self.mission}
 
 
 def visibility(see_behind: list[list[bool]]) -> list[list[bool]]:

@@ -28,14 +28,14 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
-from minigrid.core.constants import COLOR_NAMES, IDX_TO_COLOR, IDX_TO_OBJECT, OBJECT_TO_IDX
+from minigrid.core.constants import COLOR_NAMES, IDX_TO_COLOR, IDX_TO_OBJECT
 from minigrid.core.grid import Grid
 from minigrid.core.mission import MissionSpace
 from minigrid.core.world_object import Ball, Box, Goal, Key
 from minigrid.minigrid_env import MiniGridEnv
 
 from esc_cli.artifacts import EscError
-from esc_cli.domains import N_ACTIONS, VIEW, DomainEnv, visibility
+from esc_cli.domains import _PAD, N_ACTIONS, VIEW, CachedView, cached_view
 
 BUILTIN_TASKS = ("goal", "pickup-grey-box", "put-near")
 DEFAULT_MAX_STEPS = 100
@@ -70,57 +70,7 @@ def text_of(mission: str, carrying) -> str:
     return f"{mission} {status_text(carrying)}"
 
 
-_PAD = VIEW - 1  # the padding of DomainEnv's cached grid encoding
-# flat cell order of MiniGrid's view for each agent direction (it rotates left dir + 1 times)
-_ROTATION = [np.rot90(np.arange(VIEW * VIEW).reshape(VIEW, VIEW), -(d + 1)).reshape(-1)
-             for d in range(4)]
-_VISIBLE: dict[bytes, np.ndarray] = {}  # see-behind map (49 bools) -> visibility mask (49,)
-_EMPTY_CELL = np.array([OBJECT_TO_IDX["empty"], 0, 0], np.uint8)
-
-
-def cached_view(env: MiniGridEnv) -> np.ndarray:
-    """DomainEnv's cached 7x7x3 view, with the rotation as one index and the visibility
-    mask memoised per see-behind pattern (a few hundred patterns repeat all the time)."""
-    if env._cached_grid is not env.grid:
-        env._encode_all()
-    else:
-        env._encode_cell(*env.front_pos)
-    top_x, top_y, _, _ = env.get_view_exts()
-    window = (slice(top_x + _PAD, top_x + _PAD + VIEW), slice(top_y + _PAD, top_y + _PAD + VIEW))
-    order = _ROTATION[env.agent_dir]
-    image = env._enc[window].reshape(VIEW * VIEW, 3)[order]  # (49, 3), MiniGrid's order
-    see = env._see[window].reshape(VIEW * VIEW)[order]  # (49,)
-    key = see.tobytes()
-    visible = _VISIBLE.get(key)
-    if visible is None:
-        visible = _VISIBLE[key] = np.array(
-            visibility(see.reshape(VIEW, VIEW).tolist()), dtype=np.uint8).reshape(-1)
-    image = (image * visible[:, None]).reshape(VIEW, VIEW, 3)
-    image[VIEW // 2, VIEW - 1] = env.carrying.encode() if env.carrying else _EMPTY_CELL
-    return image
-
-
-class _FastObs:
-    """The cached, byte-identical view of the pre-training domains (see :func:`cached_view`).
-
-    Valid for envs whose grid changes only in the cell in front of the agent (pick-up,
-    drop, toggle), which holds for the three built-in tasks (tests check it byte for byte).
-    """
-
-    _encode_all = DomainEnv._encode_all
-    _encode_cell = DomainEnv._encode_cell
-
-    def _init_fast_obs(self, fast_obs: bool) -> None:
-        self.fast_obs = fast_obs
-        self._cached_grid = None
-
-    def gen_obs(self):
-        if not self.fast_obs:
-            return MiniGridEnv.gen_obs(self)
-        return {"image": cached_view(self), "direction": self.agent_dir, "mission": self.mission}
-
-
-class GoalEnv(_FastObs, MiniGridEnv):
+class GoalEnv(CachedView, MiniGridEnv):
     """Two rooms split by a vertical wall with one opening; the goal is in the right room."""
 
     def __init__(self, size: int = DEFAULT_SIZE["goal"], max_steps: int = DEFAULT_MAX_STEPS,
@@ -149,7 +99,7 @@ class GoalEnv(_FastObs, MiniGridEnv):
         return obs, reward, terminated, truncated, info
 
 
-class PickupGreyBoxEnv(_FastObs, MiniGridEnv):
+class PickupGreyBoxEnv(CachedView, MiniGridEnv):
     """One room with a grey box, a box of another colour and a yellow ball."""
 
     def __init__(self, size: int = DEFAULT_SIZE["pickup-grey-box"],
@@ -182,7 +132,7 @@ class PickupGreyBoxEnv(_FastObs, MiniGridEnv):
         return obs, reward, terminated, truncated, info
 
 
-class PutNearEnv(_FastObs, MiniGridEnv):
+class PutNearEnv(CachedView, MiniGridEnv):
     """Put the green key near the yellow ball, with ``boxes`` coloured boxes about."""
 
     MISSION = "put the green key near the yellow ball"
@@ -315,17 +265,17 @@ def track_grid_changes(env: MiniGridEnv) -> None:
     if env.see_through_walls:  # every cell, padding too, counts as see-behind: all visible
 
         def encode_all() -> None:
-            DomainEnv._encode_all(env)
+            CachedView._encode_all(env)
             env._see[:] = True
 
         def encode_cell(i: int, j: int) -> None:
-            DomainEnv._encode_cell(env, i, j)
+            CachedView._encode_cell(env, i, j)
             env._see[i + _PAD, j + _PAD] = True
 
         env._encode_all, env._encode_cell = encode_all, encode_cell
     else:
-        env._encode_all = types.MethodType(DomainEnv._encode_all, env)
-        env._encode_cell = types.MethodType(DomainEnv._encode_cell, env)
+        env._encode_all = types.MethodType(CachedView._encode_all, env)
+        env._encode_cell = types.MethodType(CachedView._encode_cell, env)
 
     def gen_obs():
         if env._cached_grid is env.grid:
