@@ -630,8 +630,12 @@ def write_curves(path: Path, rows: list[tuple]) -> None:
 
 
 def finetune(config: FinetuneConfig, set_path: Path | None = None, out: Path | None = None,
-             force: bool = False, quiet: bool = False, threads: int = 1) -> tuple[Artifact, bool]:
+             force: bool = False, quiet: bool = False, threads: int = 1,
+             on_progress=None) -> tuple[Artifact, bool]:
     """Run the stage; returns the run artifact and whether it already existed (skipped).
+
+    ``on_progress(step, status)``, if given, hears what the progress bar shows (the
+    pipeline uses it to show runs trained in other processes).
 
     ``threads``: torch intra-op threads while training. One by default: the networks are
     small, so a second thread buys little and, on a busy machine, its spin-waits can slow
@@ -650,13 +654,13 @@ def finetune(config: FinetuneConfig, set_path: Path | None = None, out: Path | N
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        return _run(config, spec, hyper, pretrained, writer, quiet)
+        return _run(config, spec, hyper, pretrained, writer, quiet, on_progress)
     finally:
         torch.set_num_threads(previous_threads)
 
 
 def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pretrained,
-         writer: ArtifactWriter, quiet: bool) -> tuple[Artifact, bool]:
+         writer: ArtifactWriter, quiet: bool, on_progress=None) -> tuple[Artifact, bool]:
     runner = Runner(config, spec, hyper, pretrained)
     partial = writer.begin()
     try:
@@ -675,6 +679,8 @@ def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pr
                     if "q_loss" in losses:
                         text += f"  q_loss {losses['q_loss']:.4f}"
                     bar.update(task, completed=step, status=text)
+                    if on_progress is not None:
+                        on_progress(step, text)
 
             rows, metrics = train(runner, on_eval, on_step)
         write_curves(partial / "curves.csv", rows)

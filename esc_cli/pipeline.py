@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from esc_cli.artifacts import Artifact, EscError
 from esc_cli.collect import CollectConfig, collect
-from esc_cli.console import console
+from esc_cli.console import console, progress
 from esc_cli.embodied_set import BuildSetConfig, build_set
 from esc_cli.finetune import METHODS, FinetuneConfig, finetune
 from esc_cli.report import EvalConfig, evaluate, read_summary, summary_markdown
@@ -101,8 +101,11 @@ def _stage(name: str, run) -> Artifact:
     return artifact
 
 
-def _finetune_job(config: FinetuneConfig, set_path: Path, out: Path) -> tuple[Artifact, bool]:
-    return finetune(config, set_path=set_path, out=out, quiet=True, threads=1)
+def _finetune_job(config: FinetuneConfig, set_path: Path, out: Path,
+                  updates) -> tuple[Artifact, bool]:
+    """One method in a worker process; its progress goes to the ``updates`` queue."""
+    return finetune(config, set_path=set_path, out=out, quiet=True, threads=1,
+                    on_progress=lambda step, text: updates.put((config.method, step, text)))
 
 
 def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path, workers: int,
@@ -110,7 +113,8 @@ def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path,
     """The finetune runs, one after another, or ``workers`` methods at a time.
 
     In parallel each method trains in its own process with one torch thread (the runs are
-    the same numbers either way: each depends only on its config and seeds).
+    the same numbers either way: each depends only on its config and seeds); their progress
+    comes back through a queue to one bar per method.
     """
     if workers <= 1:
         return [_stage(f"finetune {c.method}", lambda c=c: finetune(
@@ -119,18 +123,31 @@ def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path,
     start = time.perf_counter()
     runs: dict[str, Artifact] = {}
     context = multiprocessing.get_context("spawn")  # torch and fork do not mix
-    with ProcessPoolExecutor(max_workers=min(workers, len(configs)), mp_context=context) as pool:
-        jobs = {pool.submit(_finetune_job, c, set_path, runs_dir / c.method): c.method
+    with context.Manager() as manager, ProcessPoolExecutor(
+        max_workers=min(workers, len(configs)), mp_context=context
+    ) as pool, progress(quiet) as bar:
+        updates = manager.Queue()
+        steps = {c.method: c.steps for c in configs}
+        bars = {c.method: bar.add_task(f"finetune {c.method}", total=c.steps, status="queued")
                 for c in configs}
-        for job in as_completed(jobs):
-            artifact, skipped = job.result()
-            method = jobs[job]
-            runs[method] = artifact
-            what = "reused" if skipped else f"done at {time.perf_counter() - start:.1f} s"
-            success = artifact.metrics.get("final_success_mean")
-            tail = f", final success {success:.2f}" if success is not None else ""
-            console.print(f"[green]finetune {method}[/green] {what}: {artifact.path} "
-                          f"({artifact.id[:12]}){tail}")
+        jobs = {pool.submit(_finetune_job, c, set_path, runs_dir / c.method, updates): c.method
+                for c in configs}
+        pending = set(jobs)
+        while pending:
+            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+            while not updates.empty():
+                method, step, text = updates.get()
+                bar.update(bars[method], completed=step, status=text)
+            for job in finished:
+                artifact, skipped = job.result()
+                method = jobs[job]
+                runs[method] = artifact
+                what = "reused" if skipped else f"done at {time.perf_counter() - start:.1f} s"
+                bar.update(bars[method], completed=steps[method], status=what)
+                success = artifact.metrics.get("final_success_mean")
+                tail = f", final success {success:.2f}" if success is not None else ""
+                console.print(f"[green]finetune {method}[/green] {what}: {artifact.path} "
+                              f"({artifact.id[:12]}){tail}")
     return [runs[c.method] for c in configs]
 
 
