@@ -35,7 +35,7 @@ def test_smoke_pipeline_end_to_end_and_rerun_reuses(tmp_path):
 
     again = runner.invoke(app, ["pipeline", "--scale", "smoke", "--out", str(out)])
     assert again.exit_code == 0, again.output
-    assert again.output.count("reused") == len(STAGES) + len(METHODS)
+    assert again.output.count("reused:") == len(STAGES) + len(METHODS)  # a line per stage
     assert open_artifact(out / "report").id == report.id
 
 
