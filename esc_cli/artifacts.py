@@ -235,7 +235,8 @@ class ArtifactWriter:
             "config": self.config,
             "runtime": self.runtime,
             "inputs": {
-                k: {"path": str(a.path), "id": a.id} for k, a in sorted(self.inputs.items())
+                k: {"path": str(a.path.resolve()), "id": a.id}
+                for k, a in sorted(self.inputs.items())
             },
             "metrics": self.metrics,
             "shapes": self.shapes,

@@ -108,3 +108,17 @@ def test_force_replaces_in_place(tmp_path):
     writer.commit()
     assert sorted(p.name for p in first.path.iterdir()) == ["manifest.json", "new.bin"]
     assert [p.name for p in tmp_path.iterdir()] == ["a"]
+
+
+def test_lineage_survives_a_change_of_working_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    dataset_writer = ArtifactWriter("dataset", {"x": 1}, out="d")
+    dataset_writer.begin()
+    dataset = dataset_writer.commit()  # made with a relative --out
+    vae_writer = ArtifactWriter("vae", {"x": 1}, inputs={"dataset": dataset}, out="v")
+    vae_writer.begin()
+    vae_writer.commit()
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    vae = open_artifact(tmp_path / "v")
+    assert vae.input_artifact("dataset").id == dataset.id
