@@ -28,6 +28,14 @@ Out = Annotated[
 Force = Annotated[bool, typer.Option(help="Redo the stage even if --out holds this artifact.")]
 Json = Annotated[bool, typer.Option("--json", help="Print the manifest as JSON on stdout.")]
 Device = Annotated[str, typer.Option(help="Torch device: cpu, or cuda when present.")]
+# options the two training stages share
+DatasetIn = Annotated[Path, typer.Option("--dataset", help="A dataset artifact (esc collect).")]
+Steps = Annotated[int, typer.Option(help="Gradient steps.")]
+BatchSize = Annotated[int, typer.Option(help="Samples per mini-batch.")]
+Holdout = Annotated[float, typer.Option(help="Held-out fraction of each domain.")]
+CheckpointEvery = Annotated[int, typer.Option(help="Steps between checkpoints.")]
+Resume = Annotated[bool, typer.Option(help="Continue an interrupted run.")]
+Threads = Annotated[int, typer.Option(help="Torch CPU threads (0: torch's default).")]
 
 
 def user_errors(fn):
@@ -90,19 +98,19 @@ def collect(
 @app.command("train-vae")
 @user_errors
 def train_vae(
-    dataset: Annotated[Path, typer.Option(help="A dataset artifact (esc collect).")],
+    dataset: DatasetIn,
     latent_dim: Annotated[int, typer.Option(help="Size d of the latent phi.")] = 32,
-    steps: Annotated[int, typer.Option(help="Gradient steps.")] = 3000,
-    batch_size: Annotated[int, typer.Option(help="Samples per mini-batch.")] = 256,
+    steps: Steps = 3000,
+    batch_size: BatchSize = 256,
     lr: Annotated[float, typer.Option(help="Adam learning rate.")] = 1e-3,
     beta: Annotated[float, typer.Option(help="Weight of the KL term (1 = ELBO).")] = 1.0,
     hidden: Annotated[int, typer.Option(help="Width of the MLP layers.")] = 256,
-    holdout: Annotated[float, typer.Option(help="Held-out fraction of each domain.")] = 0.1,
+    holdout: Holdout = 0.1,
     seed: Annotated[int, typer.Option(help="Seed of init, batches and sampling.")] = 0,
     device: Device = "cpu",
-    checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 500,
-    resume: Annotated[bool, typer.Option(help="Continue an interrupted run.")] = False,
-    threads: Annotated[int, typer.Option(help="Torch CPU threads (0: torch's default).")] = 0,
+    checkpoint_every: CheckpointEvery = 500,
+    resume: Resume = False,
+    threads: Threads = 0,
     out: Out = None,
     force: Force = False,
     as_json: Json = False,
@@ -123,27 +131,27 @@ def train_vae(
 @app.command("train-sf")
 @user_errors
 def train_sf(
-    dataset: Annotated[Path, typer.Option(help="A dataset artifact (esc collect).")],
+    dataset: DatasetIn,
     vae: Annotated[Path, typer.Option(help="A vae artifact (esc train-vae): phi.")],
     gamma: Annotated[float, typer.Option(help="Discount of the successor features.")] = 0.95,
     lambda_u: Annotated[float, typer.Option(help="Weight of the adversarial domain term.")] = (
         1.0
     ),
     lambda_l: Annotated[float, typer.Option(help="Weight of the JSD MI lower bound.")] = 1.0,
-    steps: Annotated[int, typer.Option(help="Gradient steps.")] = 3000,
-    batch_size: Annotated[int, typer.Option(help="Samples per mini-batch.")] = 256,
+    steps: Steps = 3000,
+    batch_size: BatchSize = 256,
     lr: Annotated[float, typer.Option(help="Adam learning rate of psi.")] = 3e-4,
     head_lr: Annotated[float, typer.Option(help="Learning rate of q(Y|psi) and T(x, psi).")] = (
         1e-3
     ),
     tau: Annotated[float, typer.Option(help="Polyak rate of the target network.")] = 0.01,
     hidden: Annotated[int, typer.Option(help="Width of the psi MLP layers.")] = 256,
-    holdout: Annotated[float, typer.Option(help="Held-out fraction of each domain.")] = 0.1,
+    holdout: Holdout = 0.1,
     seed: Annotated[int, typer.Option(help="Seed of init, batches and shuffles.")] = 0,
     device: Device = "cpu",
-    checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 500,
-    resume: Annotated[bool, typer.Option(help="Continue an interrupted run.")] = False,
-    threads: Annotated[int, typer.Option(help="Torch CPU threads (0: torch's default).")] = 0,
+    checkpoint_every: CheckpointEvery = 500,
+    resume: Resume = False,
+    threads: Threads = 0,
     out: Out = None,
     force: Force = False,
     as_json: Json = False,
