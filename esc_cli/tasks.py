@@ -70,18 +70,31 @@ def text_of(mission: str, carrying) -> str:
     return f"{mission} {status_text(carrying)}"
 
 
-class GoalEnv(CachedView, MiniGridEnv):
-    """Two rooms split by a vertical wall with one opening; the goal is in the right room."""
+class _TaskEnv(CachedView, MiniGridEnv):
+    """What the built-in tasks share: one fixed ``MISSION``, a square room of ``size``, the
+    7x7 view (cached), no see-through walls, and the 6 pre-training actions."""
 
-    def __init__(self, size: int = DEFAULT_SIZE["goal"], max_steps: int = DEFAULT_MAX_STEPS,
-                 fast_obs: bool = True, **kwargs):
+    MISSION = ""
+
+    def __init__(self, size: int, max_steps: int = DEFAULT_MAX_STEPS, fast_obs: bool = True,
+                 **kwargs):
         self._init_fast_obs(fast_obs)
         super().__init__(
-            mission_space=MissionSpace(mission_func=lambda: "get to the green goal square"),
+            mission_space=MissionSpace(mission_func=lambda: self.MISSION),
             grid_size=size, max_steps=max_steps, see_through_walls=False,
             agent_view_size=VIEW, **kwargs,
         )
         self.action_space = gym.spaces.Discrete(N_ACTIONS)
+
+
+class GoalEnv(_TaskEnv):
+    """Two rooms split by a vertical wall with one opening; the goal is in the right room."""
+
+    MISSION = "get to the green goal square"
+
+    def __init__(self, size: int = DEFAULT_SIZE["goal"], max_steps: int = DEFAULT_MAX_STEPS,
+                 fast_obs: bool = True, **kwargs):
+        super().__init__(size, max_steps, fast_obs, **kwargs)
 
     def _gen_grid(self, width: int, height: int) -> None:
         self.grid = Grid(width, height)
@@ -91,7 +104,7 @@ class GoalEnv(CachedView, MiniGridEnv):
         self.grid.set(wall_x, self._rand_int(1, height - 1), None)  # the opening
         self.place_obj(Goal(), top=(wall_x + 1, 1), size=(width - wall_x - 2, height - 2))
         self.place_agent(top=(1, 1), size=(wall_x - 1, height - 2))
-        self.mission = "get to the green goal square"
+        self.mission = self.MISSION
 
     def step(self, action):
         obs, reward, terminated, truncated, info = super().step(action)
@@ -99,18 +112,14 @@ class GoalEnv(CachedView, MiniGridEnv):
         return obs, reward, terminated, truncated, info
 
 
-class PickupGreyBoxEnv(CachedView, MiniGridEnv):
+class PickupGreyBoxEnv(_TaskEnv):
     """One room with a grey box, a box of another colour and a yellow ball."""
+
+    MISSION = "pick up the grey box"
 
     def __init__(self, size: int = DEFAULT_SIZE["pickup-grey-box"],
                  max_steps: int = DEFAULT_MAX_STEPS, fast_obs: bool = True, **kwargs):
-        self._init_fast_obs(fast_obs)
-        super().__init__(
-            mission_space=MissionSpace(mission_func=lambda: "pick up the grey box"),
-            grid_size=size, max_steps=max_steps, see_through_walls=False,
-            agent_view_size=VIEW, **kwargs,
-        )
-        self.action_space = gym.spaces.Discrete(N_ACTIONS)
+        super().__init__(size, max_steps, fast_obs, **kwargs)
 
     def _gen_grid(self, width: int, height: int) -> None:
         self.grid = Grid(width, height)
@@ -121,7 +130,7 @@ class PickupGreyBoxEnv(CachedView, MiniGridEnv):
         self.place_obj(Box(other))
         self.place_obj(Ball("yellow"))
         self.place_agent()
-        self.mission = "pick up the grey box"
+        self.mission = self.MISSION
 
     def step(self, action):
         obs, reward, terminated, truncated, info = super().step(action)
@@ -132,21 +141,15 @@ class PickupGreyBoxEnv(CachedView, MiniGridEnv):
         return obs, reward, terminated, truncated, info
 
 
-class PutNearEnv(CachedView, MiniGridEnv):
+class PutNearEnv(_TaskEnv):
     """Put the green key near the yellow ball, with ``boxes`` coloured boxes about."""
 
     MISSION = "put the green key near the yellow ball"
 
     def __init__(self, size: int = DEFAULT_SIZE["put-near"], boxes: int = DEFAULT_BOXES,
                  max_steps: int = DEFAULT_MAX_STEPS, fast_obs: bool = True, **kwargs):
-        self._init_fast_obs(fast_obs)
         self.boxes = boxes
-        super().__init__(
-            mission_space=MissionSpace(mission_func=lambda: PutNearEnv.MISSION),
-            grid_size=size, max_steps=max_steps, see_through_walls=False,
-            agent_view_size=VIEW, **kwargs,
-        )
-        self.action_space = gym.spaces.Discrete(N_ACTIONS)
+        super().__init__(size, max_steps, fast_obs, **kwargs)
 
     def _gen_grid(self, width: int, height: int) -> None:
         self.grid = Grid(width, height)
