@@ -2,7 +2,8 @@
 
     python benchmarks/finetune.py [--steps 5000] [--seeds 16] [--task MiniGrid-Empty-8x8-v0]
 
-Times, in one process and one torch thread each:
+Times, in one process and one torch thread each (``--threads`` for more), denormals flushed
+to zero as ``esc finetune`` trains (:func:`esc_cli.networks.torch_threads`):
 - ``plain``: the reference, a DQN loop as CleanRL writes it (nn.Sequential MLP 147->128->128
   ->6, batch 32, numpy replay, MiniGrid's own env and view), one seed;
 - ``esc 1`` and ``esc N``: esc finetune's loop (dqn-no-text with the same network, batch and
@@ -31,6 +32,7 @@ import torch
 from torch import nn
 
 from esc_cli import finetune as ft
+from esc_cli.networks import torch_threads
 from esc_cli.tasks import resolve_task
 
 
@@ -108,8 +110,13 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--put-near", action="store_true")
     parser.add_argument("--set", default=None, help="a set artifact: also time dqn-embodied")
+    parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    with torch_threads(args.threads):
+        run_cases(args)
+
+
+def run_cases(args: argparse.Namespace) -> None:
     results = []
     small = {"hidden": (128, 128), "batch_size": 32, "learning_starts": 1000}
     cases = [(args.task, "dqn-no-text", {**small, "train_frequency": f}, f) for f in (1, 4)]
@@ -118,7 +125,8 @@ def main() -> None:
     if args.set:
         cases.append(("put-near", "dqn-embodied", {}, ft.EmbodiedHyper().train_frequency))
     for task, method, hyper, every in cases:
-        row = {"task": task, "method": method, "train_every": every, "steps": args.steps}
+        row = {"task": task, "method": method, "train_every": every, "steps": args.steps,
+               "threads": args.threads}
         if task == args.task:  # the fastest repeat of each: the least disturbed
             row["plain_steps_per_s"] = round(max(plain_dqn(task, args.steps, every)
                                                  for _ in range(args.repeats)), 1)

@@ -31,6 +31,7 @@ from safetensors.torch import save_file
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
 from esc_cli.console import progress
 from esc_cli.domains import N_ACTIONS, VIEW
+from esc_cli.networks import torch_threads
 from esc_cli.qnets import BatchedMLP, per_seed_mse
 from esc_cli.tasks import TaskEnv, TaskSpec, resolve_task, status_from_view
 from esc_cli.text import TEXT_DIM, TextTable
@@ -651,12 +652,8 @@ def finetune(config: FinetuneConfig, set_path: Path | None = None, out: Path | N
                             out=out, force=force, runtime={"device": "cpu", "threads": threads})
     if (existing := writer.existing()) is not None:
         return existing, True
-    previous_threads = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads):
         return _run(config, spec, hyper, pretrained, writer, quiet, on_progress)
-    finally:
-        torch.set_num_threads(previous_threads)
 
 
 def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pretrained,

@@ -42,6 +42,7 @@ from esc_cli.networks import (
     jsd_mi,
     one_hot_view,
     scale_grad,
+    torch_threads,
     within_domain_shuffle,
 )
 from esc_cli.vae import (
@@ -56,7 +57,6 @@ from esc_cli.vae import (
     save_checkpoint,
     set_rng_state,
     to_tensor,
-    torch_threads,
 )
 
 MODEL_FILE = "model.safetensors"

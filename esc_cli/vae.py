@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import time
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -22,7 +21,7 @@ from safetensors.torch import load_file, save_file
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
 from esc_cli.console import progress
 from esc_cli.data import OBS_SHAPE, LoaderState, RandomBatches, iter_batches, open_dataset, split
-from esc_cli.networks import CATEGORIES, CHANNELS, VAE
+from esc_cli.networks import CATEGORIES, CHANNELS, VAE, torch_threads
 
 MODEL_FILE = "model.safetensors"
 CHECKPOINT = "checkpoint.pt"
@@ -72,18 +71,6 @@ def check_runtime(checkpoint_every: int, threads: int) -> None:
         raise EscError(f"--checkpoint-every {checkpoint_every}: must be at least 1")
     if threads < 0:
         raise EscError(f"--threads {threads}: must be 0 (torch's default) or more")
-
-
-@contextmanager
-def torch_threads(threads: int):
-    """Run with ``threads`` torch CPU threads (0: leave as is), restored afterwards."""
-    before = torch.get_num_threads()
-    if threads:
-        torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def dataset_layout(dataset: Artifact, holdout: float) -> tuple[int, int, list, list]:

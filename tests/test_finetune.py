@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 from esc_cli import finetune as ft
 from esc_cli.cli import app
+from esc_cli.networks import torch_threads
 from esc_cli.qnets import BatchedLinear, BatchedMLP, per_seed_mse
 from esc_cli.tasks import resolve_task
 
@@ -23,11 +24,10 @@ FAST = {"learning_starts": 50, "target_network_frequency": 100, "batch_size": 8,
 
 @pytest.fixture(autouse=True)
 def one_thread():
-    """As the stage runs (--threads 1): small nets, so a second thread only adds waiting."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+    """As the stage runs (--threads 1, denormals flushed): small nets, so a second thread
+    only adds waiting."""
+    with torch_threads(1):
+        yield
 
 
 def small(method: str, seeds: int, seed: int = 0, steps: int = 400, **kw) -> ft.FinetuneConfig:
