@@ -291,28 +291,81 @@ class PretrainData:
     Reward 0 (the dataset is reward-free), terminated as stored (never true: episodes only
     time out). Its z is the task's own mission followed by the status read from the view's
     carried-object cell, i.e. the text the agent's text sensor would have produced there.
+
+    Held compactly: a random walk sees the same views again and again, so the samples are
+    kept as the dataset's distinct views ``views`` (V, 7, 7, 3) plus, per sample, two int32
+    rows of it, the action and the terminal flag: 10 bytes a sample (plus 147 per distinct
+    view) instead of the 294 of two raw views, so the paper's 150M samples fit in memory.
+    The dataset is read chunk by chunk; nothing the size of the raw views is ever held.
     """
 
+    READ_ROWS = 1 << 16  # rows read and deduplicated at a time
+
     def __init__(self, dataset: Artifact, mission: str, texts: TextTable):
-        from esc_cli.data import open_dataset
+        from esc_cli.data import iter_batches, open_dataset
 
         group = open_dataset(dataset)
-        self.obs = torch.from_numpy(np.asarray(group["obs"][:]))  # (M, 7, 7, 3) uint8
-        self.next_obs = torch.from_numpy(np.asarray(group["next_obs"][:]))
-        self.action = torch.from_numpy(np.asarray(group["action"][:]).astype(np.int64))
-        self.terminated = torch.from_numpy(np.asarray(group["terminated"][:]).astype(np.float32))
-        self.text = self._texts(self.obs, mission, texts)  # (M,) int64
-        self.next_text = self._texts(self.next_obs, mission, texts)
+        m = group["action"].shape[0]
+        obs, next_obs = np.empty(m, np.int32), np.empty(m, np.int32)  # rows of self.views
+        action, terminated = np.empty(m, np.uint8), np.empty(m, bool)
+        index: dict[bytes, int] = {}  # a distinct view's bytes -> its row
+        new_views: list[np.ndarray] = []  # (v, 147) uint8 blocks, in row order
+        start = 0
+        for rows in iter_batches(group, self.READ_ROWS,
+                                 fields=("obs", "next_obs", "action", "terminated")):
+            b = len(rows["action"])
+            both = np.concatenate([rows["obs"], rows["next_obs"]]).reshape(2 * b, -1)
+            ids, fresh = _distinct_rows(both, index)
+            obs[start:start + b], next_obs[start:start + b] = ids[:b], ids[b:]
+            action[start:start + b], terminated[start:start + b] = rows["action"], rows[
+                "terminated"]
+            new_views.append(fresh)
+            start += b
+        self.views = torch.from_numpy(
+            np.concatenate(new_views).reshape(-1, VIEW, VIEW, 3))  # (V, 7, 7, 3) uint8
+        self.obs, self.next_obs = torch.from_numpy(obs), torch.from_numpy(next_obs)  # (M,)
+        self.action = torch.from_numpy(action)  # (M,) uint8
+        self.terminated = torch.from_numpy(terminated)  # (M,) bool
+        self.view_text = self._texts(self.views, mission, texts)  # (V,) int64 TextTable ids
 
     @staticmethod
     def _texts(views: torch.Tensor, mission: str, texts: TextTable) -> torch.Tensor:
-        carried = views[:, VIEW // 2, VIEW - 1, :2].numpy()  # (M, 2) object, colour
+        carried = views[:, VIEW // 2, VIEW - 1, :2].numpy()  # (V, 2) object, colour
         codes, inverse = np.unique(carried, axis=0, return_inverse=True)
         strings = [f"{mission} {status_from_view(_cell_view(c))}" for c in codes]
         return torch.from_numpy(texts.ids(strings)[inverse.reshape(-1)])
 
     def __len__(self) -> int:
         return len(self.obs)
+
+    def sample(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Samples ``rows`` (N, B): views (N, B, 7, 7, 3) and the rest (N, B)."""
+        obs, next_obs = self.obs[rows].long(), self.next_obs[rows].long()
+        return {"obs": self.views[obs], "next_obs": self.views[next_obs],
+                "text": self.view_text[obs], "next_text": self.view_text[next_obs],
+                "action": self.action[rows].long(),
+                "terminated": self.terminated[rows].float()}
+
+
+def _distinct_rows(rows: np.ndarray, index: dict[bytes, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Ids (n,) int32 of ``rows`` (n, w) uint8 in ``index`` (grown in place), and the rows
+    seen for the first time, in id order (k, w). Duplicates are merged with one numpy sort
+    first, so the Python dictionary sees each distinct row of the block once."""
+    width = rows.shape[1]
+    keys = np.ascontiguousarray(rows).view(f"V{width}").ravel()
+    distinct, inverse = np.unique(keys, return_inverse=True)
+    raw = distinct.tobytes()
+    ids = np.empty(len(distinct), np.int32)
+    fresh = []
+    for i in range(len(distinct)):
+        key = raw[i * width:(i + 1) * width]
+        row = index.get(key)
+        if row is None:
+            row = index[key] = len(index)
+            fresh.append(i)
+        ids[i] = row
+    new_rows = distinct[fresh].view(np.uint8).reshape(-1, width)
+    return ids[inverse.reshape(-1)], new_rows
 
 
 def _cell_view(code: np.ndarray) -> np.ndarray:
@@ -524,21 +577,21 @@ class Runner:
         m = len(pre)
         from_pre = rows < m  # (N, B): rows [0, m) are the dataset's, the rest the seed's own
         own = replay.sample((rows - m).clamp(0, max(replay.size - 1, 0)))
-        pre_rows = rows.clamp(max=m - 1)
+        dataset = pre.sample(rows.clamp(max=m - 1))
         mask5 = from_pre[..., None, None, None]
 
         def pick(pre_value, own_value):
             return torch.where(from_pre, pre_value, own_value)
 
-        obs = torch.where(mask5, pre.obs[pre_rows], self.views.views[own["obs"]])
-        next_obs = torch.where(mask5, pre.next_obs[pre_rows], self.views.views[own["next_obs"]])
-        text = pick(pre.text[pre_rows], own["text"])
-        next_text = pick(pre.next_text[pre_rows], own["next_text"])
+        obs = torch.where(mask5, dataset["obs"], self.views.views[own["obs"]])
+        next_obs = torch.where(mask5, dataset["next_obs"], self.views.views[own["next_obs"]])
+        text = pick(dataset["text"], own["text"])
+        next_text = pick(dataset["next_text"], own["next_text"])
         return {"input": agent.inputs(obs, None, text),
                 "next_input": agent.inputs(next_obs, None, next_text),
                 "reward": pick(torch.zeros(()), own["reward"]),
-                "terminated": pick(pre.terminated[pre_rows], own["terminated"]),
-                "action": pick(pre.action[pre_rows], own["action"])}
+                "terminated": pick(dataset["terminated"], own["terminated"]),
+                "action": pick(dataset["action"], own["action"])}
 
     @torch.no_grad()
     def evaluate(self, round_: int) -> tuple[np.ndarray, np.ndarray]:
@@ -617,6 +670,9 @@ def train(runner: Runner, on_eval=None, on_step=None) -> tuple[list[tuple], dict
         "env_steps_per_s": round(env_steps / max(seconds - eval_seconds, 1e-9), 1),
         "distinct_views": len(runner.views),
         "distinct_texts": len(runner.texts) if runner.texts is not None else 0,
+        **({"pretrain_samples": len(runner.pretrain),
+            "pretrain_distinct_views": len(runner.pretrain.views)}
+           if runner.pretrain is not None else {}),
         **{f"final_{k}": round(v, 6) for k, v in losses.items()},
     }
     return rows, metrics

@@ -195,23 +195,28 @@ def test_dqn_vae_feeds_the_frozen_vae_mean(tiny_set):
     assert r.agent.q.layers[0].weight.shape[1] == vae.encode_mean(views[:1]).shape[1] + 384
 
 
-def test_er_buffer_holds_the_whole_pretraining_dataset(tiny_set, tiny_dataset):
+def test_er_buffer_holds_the_whole_pretraining_dataset(tiny_set, tiny_dataset, monkeypatch):
     from esc_cli.data import open_dataset
+    from esc_cli.tasks import status_from_view
 
+    monkeypatch.setattr(ft.PretrainData, "READ_ROWS", 512)  # read in 5 blocks: ids must agree
     r = runner(small("er", 2), tiny_set.path)
     group = open_dataset(tiny_dataset)
-    assert torch.equal(r.pretrain.obs, torch.from_numpy(group["obs"][:]))
-    assert torch.equal(r.pretrain.next_obs, torch.from_numpy(group["next_obs"][:]))
-    assert torch.equal(r.pretrain.action, torch.from_numpy(group["action"][:].astype(np.int64)))
+    everything = r.pretrain.sample(torch.arange(len(r.pretrain))[None])  # (1, M) rows
+    assert torch.equal(everything["obs"][0], torch.from_numpy(group["obs"][:]))
+    assert torch.equal(everything["next_obs"][0], torch.from_numpy(group["next_obs"][:]))
+    assert torch.equal(everything["action"][0], torch.from_numpy(group["action"][:]).long())
+    assert len(r.pretrain.views) < len(r.pretrain)  # held as distinct views + row ids
     mission = "put the green key near the yellow ball"
     texts = {i: s for s, i in r.texts.index.items()}
-    assert texts[int(r.pretrain.text[0])].startswith(mission + " and I have ")
+    assert [texts[int(i)] for i in everything["text"][0]] == [
+        f"{mission} {status_from_view(view.numpy())}" for view in everything["obs"][0]]
     for t in range(40):
         r.env_step(r.act(t))
     batch = r.sample()  # 2 x 8 rows of 2,100 + 40: nearly all from the dataset
     x = batch["input"][..., :147].to(torch.uint8).view(2, -1, 7, 7, 3)
     rows = {bytes(o.numpy().tobytes()) + bytes([a]) for o, a in
-            zip(r.pretrain.obs, r.pretrain.action.tolist(), strict=True)}
+            zip(everything["obs"][0], everything["action"][0].tolist(), strict=True)}
     found = [bytes(x[i, j].numpy().tobytes()) + bytes([int(batch["action"][i, j])]) in rows
              for i in range(2) for j in range(x.shape[1])]
     assert sum(found) >= 12
