@@ -226,6 +226,8 @@ def finetune(
     hp: Annotated[list[str] | None, typer.Option(
         help="Override a hyperparameter, NAME=VALUE (repeatable; see the README).")] = None,
     threads: Annotated[int, typer.Option(help="Torch threads (small nets: 1 is fastest).")] = 1,
+    resume: Annotated[bool, typer.Option(
+        help="Continue an interrupted run from its last evaluation's checkpoint.")] = False,
     out: Out = None,
     force: Force = False,
     as_json: Json = False,
@@ -245,7 +247,7 @@ def finetune(
         max_episode_steps=max_episode_steps, hyper=overrides,
     )
     artifact, skipped = stage.finetune(config, set_, out=out, force=force, quiet=as_json,
-                                       threads=threads)
+                                       threads=threads, resume=resume)
     report(artifact, as_json, skipped)
 
 

@@ -35,10 +35,12 @@ from esc_cli.networks import torch_threads
 from esc_cli.qnets import BatchedMLP, per_seed_mse
 from esc_cli.tasks import TaskEnv, TaskSpec, resolve_task, status_from_view
 from esc_cli.text import TEXT_DIM, TextTable
+from esc_cli.vae import save_checkpoint
 
 METHODS = ("dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text")
 NEEDS_SET = ("dqn-embodied", "er", "dqn-vae")
 CURVE_COLUMNS = ("seed", "step", "success_rate", "mean_return")
+CHECKPOINT = "checkpoint.pt"
 FEATURE_BLOCK = 8  # views per frozen-network call: fixed, so values never depend on batching
 
 
@@ -214,6 +216,24 @@ class ViewTable:
     def __len__(self) -> int:
         return len(self.index)
 
+    def state(self) -> dict:
+        n = len(self)
+        return {"views": self.views[:n].clone(), "values": {k: v[:n].clone()
+                                                            for k, v in self.values.items()}}
+
+    def load_state(self, state: dict) -> None:
+        """The table as saved: the same rows in the same order, features not recomputed."""
+        views = state["views"]  # (V, 7, 7, 3) uint8
+        self.views = torch.zeros((max(len(views), len(self.views)), *views.shape[1:]),
+                                 dtype=torch.uint8)
+        self.views[: len(views)] = views
+        self.index = {view.numpy().tobytes(): i for i, view in enumerate(views)}
+        self.values = {}
+        for name, value in state["values"].items():
+            self.values[name] = torch.zeros((len(self.views), *value.shape[1:]),
+                                            dtype=value.dtype)
+            self.values[name][: len(value)] = value
+
     def ids(self, views: np.ndarray) -> np.ndarray:
         """Row ids (B,) int64 of views (B, 7, 7, 3) uint8, adding (and featurising) new ones."""
         out = np.empty(len(views), dtype=np.int64)
@@ -283,6 +303,12 @@ class Replay:
     def sample(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
         """rows (N, B) int64 in [0, size) -> each field (N, B)."""
         return {k: v.gather(1, rows) for k, v in self.data.items()}
+
+    def state(self) -> dict:
+        return {"data": self.data, "size": self.size, "pos": self.pos}
+
+    def load_state(self, state: dict) -> None:
+        self.data, self.size, self.pos = state["data"], state["size"], state["pos"]
 
 
 class PretrainData:
@@ -466,6 +492,17 @@ class Agent:
             losses["v_loss"] = v_loss.item() / len(reward)
         return losses
 
+    def state(self) -> dict:
+        """Networks, target networks and optimisers (a checkpoint's agent part)."""
+        parts = {"q": self.q, "q_target": self.q_target, "q_opt": self.q_opt}
+        if self.method == "dqn-embodied":
+            parts |= {"v": self.v, "v_target": self.v_target, "v_opt": self.v_opt}
+        return {name: part.state_dict() for name, part in parts.items()}
+
+    def load_state(self, state: dict) -> None:
+        for name, part_state in state.items():
+            getattr(self, name).load_state_dict(part_state)
+
     def weights(self) -> dict[str, torch.Tensor]:
         out = {f"q.{k}": v.detach().contiguous() for k, v in self.q.state_dict().items()}
         if self.method == "dqn-embodied":
@@ -517,6 +554,35 @@ class Runner:
         self.obs = np.stack([view for view, _ in first])  # (N, 7, 7, 3)
         self.text = [text for _, text in first]
         self.eval_envs = [[TaskEnv(spec) for _ in range(config.eval_episodes)] for _ in self.seeds]
+        self.step = 0  # env steps done (per seed)
+        self.rows: list[tuple] = []  # curve rows so far: (seed, step, success, mean return)
+        self.losses: dict[str, float] = {}
+
+    def checkpoint(self) -> dict:
+        """Everything the run's future depends on, so :meth:`restore` continues it exactly
+        (the exploration coins and random actions are redrawn from the seeds)."""
+        return {"step": self.step, "rows": self.rows, "losses": self.losses,
+                "agent": self.agent.state(), "replay": self.replay.state(),
+                "views": self.views.state(),
+                "texts": None if self.texts is None else {
+                    "strings": list(self.texts.index), "vectors": self.texts.vectors},
+                "sample_rngs": [r.bit_generator.state for r in self.sample_rngs],
+                "envs": [env.snapshot() for env in self.envs]}
+
+    def restore(self, saved: dict) -> None:
+        self.step, self.rows, self.losses = saved["step"], saved["rows"], saved["losses"]
+        self.agent.load_state(saved["agent"])
+        self.replay.load_state(saved["replay"])
+        self.views.load_state(saved["views"])
+        if self.texts is not None:
+            self.texts.index = {text: i for i, text in enumerate(saved["texts"]["strings"])}
+            self.texts.vectors = saved["texts"]["vectors"]
+        for rng, state in zip(self.sample_rngs, saved["sample_rngs"], strict=True):
+            rng.bit_generator.state = state
+        current = [env.restore(snap) for env, snap in zip(self.envs, saved["envs"],
+                                                             strict=True)]
+        self.obs = np.stack([view for view, _ in current])
+        self.text = [text for _, text in current]
 
     def _text_ids(self, texts: list[str]) -> np.ndarray:
         return self.texts.ids(texts) if self.texts is not None else np.zeros(len(texts), np.int64)
@@ -636,46 +702,52 @@ def run_config(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper) -> dict:
     }
 
 
-def train(runner: Runner, on_eval=None, on_step=None) -> tuple[list[tuple], dict]:
-    """The CleanRL-style loop over all seeds at once; returns curve rows and metrics."""
+def train(runner: Runner, on_eval=None, on_step=None, on_checkpoint=None
+          ) -> tuple[list[tuple], dict]:
+    """The CleanRL-style loop over all seeds at once, from ``runner.step`` on; returns the
+    curve rows and metrics. ``on_checkpoint()`` is called after each evaluation but the
+    last (the moment a checkpoint is worth taking)."""
     config, hyper, agent = runner.config, runner.hyper, runner.agent
     evals = set(eval_steps(config.steps, config.eval_every))
-    rows: list[tuple] = []
-    losses: dict[str, float] = {}
+    resumed_from = runner.step
     t0 = time.perf_counter()
     eval_seconds = 0.0
-    for global_step in range(config.steps):
+    for global_step in range(runner.step, config.steps):
         actions = runner.act(global_step)
         runner.env_step(actions)
         if global_step >= hyper.learning_starts and global_step % hyper.train_frequency == 0:
-            losses = agent.update(runner.sample())
+            runner.losses = agent.update(runner.sample())
         if global_step % hyper.target_network_frequency == 0:
             agent.sync_targets()
-        if global_step + 1 in evals:
+        runner.step = global_step + 1
+        if runner.step in evals:
             e0 = time.perf_counter()
-            success, returns = runner.evaluate(len(rows) // len(runner.seeds))
+            success, returns = runner.evaluate(len(runner.rows) // len(runner.seeds))
             eval_seconds += time.perf_counter() - e0
-            rows += [(s, global_step + 1, float(sr), float(mr))
-                     for s, sr, mr in zip(runner.seeds, success, returns, strict=True)]
+            runner.rows += [(s, runner.step, float(sr), float(mr))
+                            for s, sr, mr in zip(runner.seeds, success, returns, strict=True)]
             if on_eval is not None:
-                on_eval(global_step + 1, success)
+                on_eval(runner.step, success)
+            if on_checkpoint is not None and runner.step < config.steps:
+                on_checkpoint()
         if on_step is not None:
-            on_step(global_step + 1, losses)
+            on_step(runner.step, runner.losses)
     seconds = time.perf_counter() - t0
-    env_steps = config.steps * config.seeds
+    env_steps = (config.steps - resumed_from) * config.seeds
     metrics = {
         "seconds": round(seconds, 3),
         "eval_seconds": round(eval_seconds, 3),
         "env_steps": env_steps,
         "env_steps_per_s": round(env_steps / max(seconds - eval_seconds, 1e-9), 1),
+        "steps_resumed_from": resumed_from,
         "distinct_views": len(runner.views),
         "distinct_texts": len(runner.texts) if runner.texts is not None else 0,
         **({"pretrain_samples": len(runner.pretrain),
             "pretrain_distinct_views": len(runner.pretrain.views)}
            if runner.pretrain is not None else {}),
-        **{f"final_{k}": round(v, 6) for k, v in losses.items()},
+        **{f"final_{k}": round(v, 6) for k, v in runner.losses.items()},
     }
-    return rows, metrics
+    return runner.rows, metrics
 
 
 def write_curves(path: Path, rows: list[tuple]) -> None:
@@ -687,9 +759,13 @@ def write_curves(path: Path, rows: list[tuple]) -> None:
 
 
 def finetune(config: FinetuneConfig, set_path: Path | None = None, out: Path | None = None,
-             force: bool = False, quiet: bool = False, threads: int = 1,
+             force: bool = False, quiet: bool = False, threads: int = 1, resume: bool = False,
              on_progress=None) -> tuple[Artifact, bool]:
     """Run the stage; returns the run artifact and whether it already existed (skipped).
+
+    A checkpoint (:meth:`Runner.checkpoint`) is written into the partial directory after
+    every evaluation but the last; ``resume`` continues an interrupted run from it, with
+    the same numbers as a run never interrupted. Without one, an interrupt leaves nothing.
 
     ``on_progress(step, status)``, if given, hears what the progress bar shows (the
     pipeline uses it to show runs trained in other processes).
@@ -709,18 +785,27 @@ def finetune(config: FinetuneConfig, set_path: Path | None = None, out: Path | N
     if (existing := writer.existing()) is not None:
         return existing, True
     with torch_threads(threads):
-        return _run(config, spec, hyper, pretrained, writer, quiet, on_progress)
+        return _run(config, spec, hyper, pretrained, writer, quiet, resume, on_progress)
 
 
 def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pretrained,
-         writer: ArtifactWriter, quiet: bool, on_progress=None) -> tuple[Artifact, bool]:
+         writer: ArtifactWriter, quiet: bool, resume: bool, on_progress=None
+         ) -> tuple[Artifact, bool]:
     runner = Runner(config, spec, hyper, pretrained)
+    can_resume = resume and writer.resumable() and not writer.force
     partial = writer.begin()
+    checkpoint = partial / CHECKPOINT
+    if can_resume and checkpoint.is_file():
+        runner.restore(torch.load(checkpoint, weights_only=False))
+    else:
+        checkpoint.unlink(missing_ok=True)  # a stale one must not be resumed later
     try:
         with progress(quiet) as bar:
+            resumed = f", resumed at step {runner.step}" if runner.step else ""
             task = bar.add_task(f"finetune {config.method}", total=config.steps,
-                                status=f"{config.seeds} seeds")
-            latest = {"success": None}
+                                completed=runner.step, status=f"{config.seeds} seeds{resumed}")
+            latest = {"success": float(np.mean([r[2] for r in runner.rows[-config.seeds:]]))
+                      if runner.rows else None}
 
             def on_eval(step, success):
                 latest["success"] = float(np.mean(success))
@@ -735,14 +820,17 @@ def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pr
                     if on_progress is not None:
                         on_progress(step, text)
 
-            rows, metrics = train(runner, on_eval, on_step)
+            rows, metrics = train(runner, on_eval, on_step, on_checkpoint=lambda: save_checkpoint(
+                checkpoint, runner.checkpoint()))
         write_curves(partial / "curves.csv", rows)
         weights = runner.agent.weights()
         save_file(weights, str(partial / "model.safetensors"),
                   metadata={"seeds": ",".join(map(str, runner.seeds)), "method": config.method})
     except BaseException:
-        writer.abandon()  # no resume for finetune: an interrupted run leaves nothing
-        raise
+        if not checkpoint.is_file():
+            writer.abandon()  # nothing worth resuming: leave nothing
+        raise  # a checkpoint stays in the partial directory for --resume
+    checkpoint.unlink(missing_ok=True)
     final = {s: sr for s, step, sr, _ in rows if step == config.steps}
     metrics["final_success_mean"] = round(float(np.mean(list(final.values()))), 6)
     writer.metrics = metrics

@@ -104,7 +104,7 @@ def _stage(name: str, run) -> Artifact:
 def _finetune_job(config: FinetuneConfig, set_path: Path, out: Path,
                   updates) -> tuple[Artifact, bool]:
     """One method in a worker process; its progress goes to the ``updates`` queue."""
-    return finetune(config, set_path=set_path, out=out, quiet=True, threads=1,
+    return finetune(config, set_path=set_path, out=out, quiet=True, threads=1, resume=True,
                     on_progress=lambda step, text: updates.put((config.method, step, text)))
 
 
@@ -118,7 +118,8 @@ def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path,
     """
     if workers <= 1:
         return [_stage(f"finetune {c.method}", lambda c=c: finetune(
-            c, set_path=set_path, out=runs_dir / c.method, quiet=quiet)) for c in configs]
+            c, set_path=set_path, out=runs_dir / c.method, quiet=quiet, resume=True))
+            for c in configs]
     console.rule(f"[bold]finetune: {len(configs)} methods, {workers} at a time")
     start = time.perf_counter()
     runs: dict[str, Artifact] = {}

@@ -310,19 +310,39 @@ class TaskEnv:
             registered = RegisteredTask(spec.name)
             self.env, self._gym = registered.env, registered.wrapped
         self.builtin = spec.name in BUILTIN_TASKS
+        self._episode: dict = {"seed": None, "rng": None, "actions": []}
 
     def _text(self, obs) -> str:
         return text_of(obs["mission"], self.env.carrying)
 
     def reset(self, seed: int | None = None) -> tuple[np.ndarray, str]:
+        rng = None if seed is not None else self.env.np_random.bit_generator.state
+        self._episode = {"seed": seed, "rng": rng, "actions": []}  # see snapshot()
         obs, _ = self._gym.reset(seed=seed)
         return obs["image"], self._text(obs)
+
+    def snapshot(self) -> dict:
+        """What rebuilds this env's state exactly: how the episode began (its reset seed, or
+        the generator's state before a seedless reset) and the actions since."""
+        return {**self._episode, "actions": list(self._episode["actions"])}
+
+    def restore(self, snapshot: dict) -> tuple[np.ndarray, str]:
+        """Bring a fresh env to ``snapshot``'s state by replaying its episode (at most one
+        episode's steps); returns the current view and text."""
+        if snapshot["seed"] is None:
+            self._gym.reset(seed=0)  # create the generator, then give it the saved state
+            self.env.np_random.bit_generator.state = snapshot["rng"]
+        view, text = self.reset(seed=snapshot["seed"])
+        for action in snapshot["actions"]:
+            view, text, *_ = self.step(action)
+        return view, text
 
     def step(self, action: int) -> tuple[np.ndarray, str, float, bool, bool, dict]:
         """(view (7,7,3) uint8, text, reward, terminated, truncated, info with success)."""
         if not 0 <= action < N_ACTIONS:
             raise ValueError(f"action {action} outside the {N_ACTIONS} actions")
         obs, reward, terminated, truncated, info = self._gym.step(action)
+        self._episode["actions"].append(int(action))
         if not self.builtin:  # the episode ended with a positive reward
             info = {**info, "success": bool((terminated or truncated) and reward > 0)}
         return obs["image"], self._text(obs), float(reward), terminated, truncated, info

@@ -233,7 +233,7 @@ def test_cli_writes_curves_weights_and_config(tmp_path):
     result = invoke("--task", "put-near", "--method", "dqn-no-text", "--seeds", "2",
                     "--steps", "300", "--eval-every", "150", "--eval-episodes", "2",
                     "--seed", "4", "--hp", "learning_starts=50", "--hp", "hidden=16,16",
-                    "--out", str(out), "--json")
+                    "--resume", "--out", str(out), "--json")  # --resume with nothing to resume
     assert result.exit_code == 0, result.output
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["kind"] == "run"
@@ -283,7 +283,7 @@ def test_an_artifact_of_the_wrong_kind_is_refused(tmp_path, tiny_dataset):
 
 
 def test_interrupt_leaves_nothing_that_looks_complete(tmp_path, monkeypatch):
-    def interrupted(runner, on_eval=None, on_step=None):
+    def interrupted(runner, on_eval=None, on_step=None, on_checkpoint=None):
         runner.env_step(runner.act(0))
         raise KeyboardInterrupt
 
@@ -292,3 +292,31 @@ def test_interrupt_leaves_nothing_that_looks_complete(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         ft.finetune(small("dqn-no-text", 1), out=out, quiet=True)
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("method", ["dqn", "dqn-embodied"])
+def test_resume_continues_an_interrupted_run_exactly(tmp_path, monkeypatch, tiny_set, method):
+    """Interrupted at step 500 of 600 (checkpoints after the evaluations at 200 and 400),
+    then --resume: the same curves and bit-identical weights as a run never interrupted."""
+    config = small(method, 2, steps=600)
+    whole, _ = ft.finetune(config, tiny_set.path, out=tmp_path / "whole", quiet=True)
+    plain_step = ft.Runner.env_step
+
+    def interrupted_at_500(self, actions):
+        if self.step == 500:
+            raise KeyboardInterrupt
+        plain_step(self, actions)
+
+    monkeypatch.setattr(ft.Runner, "env_step", interrupted_at_500)
+    out = tmp_path / "cut"
+    with pytest.raises(KeyboardInterrupt):
+        ft.finetune(config, tiny_set.path, out=out, quiet=True)
+    assert not out.exists() and (tmp_path / ".cut.partial" / ft.CHECKPOINT).is_file()
+    monkeypatch.setattr(ft.Runner, "env_step", plain_step)
+    resumed, skipped = ft.finetune(config, tiny_set.path, out=out, quiet=True, resume=True)
+    assert not skipped and resumed.metrics["steps_resumed_from"] == 400
+    assert (out / "curves.csv").read_text() == (whole.path / "curves.csv").read_text()
+    cut_weights, whole_weights = load_file(out / "model.safetensors"), load_file(
+        whole.path / "model.safetensors")
+    assert all(torch.equal(cut_weights[k], whole_weights[k]) for k in whole_weights)
+    assert not (out / ft.CHECKPOINT).exists()

@@ -153,3 +153,28 @@ def test_registered_id_uses_its_mission_and_positive_reward_as_success():
 def test_bad_task_options_are_one_clear_error(bad, message):
     with pytest.raises(EscError, match=message):
         resolve_task(**bad)
+
+
+@pytest.mark.parametrize("task", ["put-near", "MiniGrid-Fetch-5x5-N2-v0"])
+def test_a_snapshot_restores_an_env_exactly(task):
+    """finetune's checkpoint keeps each env as (how its episode began, actions since);
+    a fresh env restored from it goes on step for step, resets included."""
+    spec = resolve_task(task)
+    env, actions = TaskEnv(spec), np.random.default_rng(0).integers(0, 6, 300)
+    view, text = env.reset(seed=3)
+    for action in actions[:150]:
+        view, text, _, terminated, truncated, _ = env.step(int(action))
+        if terminated or truncated:
+            view, text = env.reset()
+    snapshot = env.snapshot()
+    assert snapshot["seed"] is None and snapshot["actions"]  # mid-episode after a seedless reset
+    restored = TaskEnv(spec)
+    restored_view, restored_text = restored.restore(snapshot)
+    np.testing.assert_array_equal(restored_view, view)
+    assert restored_text == text
+    for action in actions[150:]:
+        a, b = env.step(int(action)), restored.step(int(action))
+        np.testing.assert_array_equal(a[0], b[0])
+        assert a[1:5] == b[1:5]
+        if a[3] or a[4]:
+            np.testing.assert_array_equal(env.reset()[0], restored.reset()[0])

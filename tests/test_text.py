@@ -24,7 +24,8 @@ def test_embeddings_are_384_d_unit_vectors_loaded_offline():
 
 
 def test_each_distinct_string_is_embedded_once_and_alone():
-    strings = [f"{MISSION} and I have the {c} box" for c in ("red", "blue")]
+    # a mission no task has, so no earlier test can have embedded these (the cache is global)
+    strings = [f"count the stars twice and I have the {c} box" for c in ("red", "blue")]
     before = len(text._cache)
     first = embed([strings[0], strings[1], strings[0]])
     assert len(text._cache) == before + 2
