@@ -14,6 +14,9 @@ buffers hold row ids. Frozen per-view features (phi_VAE(x), and the 6 nearest pr
 Pi(x, a) of dqn-embodied) are computed once per distinct view, in fixed blocks of 8 views,
 so a value never depends on which other views were new at the same step; likewise each
 distinct text is embedded once (:class:`esc_cli.text.TextTable`).
+
+After each evaluation the whole run state is checkpointed (:meth:`Runner.checkpoint`), so
+``resume`` continues an interrupted run exactly.
 """
 
 from __future__ import annotations
