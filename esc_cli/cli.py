@@ -246,8 +246,14 @@ def finetune(
         eval_episodes=eval_episodes, seed=seed, room_size=room_size, boxes=boxes,
         max_episode_steps=max_episode_steps, hyper=overrides,
     )
-    artifact, skipped = stage.finetune(config, set_, out=out, force=force, quiet=as_json,
-                                       threads=threads, resume=resume)
+    try:
+        artifact, skipped = stage.finetune(config, set_, out=out, force=force, quiet=as_json,
+                                           threads=threads, resume=resume)
+    except KeyboardInterrupt:
+        console.print("[yellow]interrupted:[/yellow] nothing was written as complete; the same "
+                      "command with --resume goes on from the last evaluation's checkpoint",
+                      highlight=False, soft_wrap=True)
+        raise typer.Exit(130) from None
     report(artifact, as_json, skipped)
 
 

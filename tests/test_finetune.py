@@ -312,6 +312,11 @@ def test_resume_continues_an_interrupted_run_exactly(tmp_path, monkeypatch, tiny
     with pytest.raises(KeyboardInterrupt):
         ft.finetune(config, tiny_set.path, out=out, quiet=True)
     assert not out.exists() and (tmp_path / ".cut.partial" / ft.CHECKPOINT).is_file()
+    if method == "dqn":  # the CLI says how to go on, in one line, exit 130 (as for SIGINT)
+        result = invoke("--task", "put-near", "--method", "dqn", "--steps", "600",
+                        "--out", str(tmp_path / "cli"))
+        assert result.exit_code == 130 and "Traceback" not in result.output
+        assert "with --resume goes on" in result.output.strip().splitlines()[-1]  # after the bar
     monkeypatch.setattr(ft.Runner, "env_step", plain_step)
     resumed, skipped = ft.finetune(config, tiny_set.path, out=out, quiet=True, resume=True)
     assert not skipped and resumed.metrics["steps_resumed_from"] == 400
