@@ -567,8 +567,7 @@ class Runner:
         return {"step": self.step, "rows": self.rows, "losses": self.losses,
                 "agent": self.agent.state(), "replay": self.replay.state(),
                 "views": self.views.state(),
-                "texts": None if self.texts is None else {
-                    "strings": list(self.texts.index), "vectors": self.texts.vectors},
+                "texts": None if self.texts is None else self.texts.state(),
                 "sample_rngs": [r.bit_generator.state for r in self.sample_rngs],
                 "envs": [env.snapshot() for env in self.envs]}
 
@@ -578,8 +577,7 @@ class Runner:
         self.replay.load_state(saved["replay"])
         self.views.load_state(saved["views"])
         if self.texts is not None:
-            self.texts.index = {text: i for i, text in enumerate(saved["texts"]["strings"])}
-            self.texts.vectors = saved["texts"]["vectors"]
+            self.texts.load_state(saved["texts"])
         for rng, state in zip(self.sample_rngs, saved["sample_rngs"], strict=True):
             rng.bit_generator.state = state
         current = [env.restore(snap) for env, snap in zip(self.envs, saved["envs"],

@@ -73,3 +73,11 @@ class TextTable:
 
     def __len__(self) -> int:
         return len(self.index)
+
+    def state(self) -> dict:
+        return {"strings": list(self.index), "vectors": self.vectors}
+
+    def load_state(self, state: dict) -> None:
+        """The table as saved: the same rows in the same order, nothing re-embedded."""
+        self.index = {text: i for i, text in enumerate(state["strings"])}
+        self.vectors = state["vectors"]

@@ -20,30 +20,28 @@ from esc_cli.tasks import (
 LEFT, RIGHT, FORWARD, PICKUP, DROP, TOGGLE = range(6)
 
 
-@pytest.mark.parametrize("name", BUILTIN_TASKS)
-def test_fast_view_is_minigrids_view_byte_for_byte(name):
-    env = TaskEnv(resolve_task(name))
-    rng = np.random.default_rng(1)
-    view, _ = env.reset(seed=3)
-    for _ in range(400):
+def assert_fast_view_exact(task: str, reset_seed: int, rng_seed: int, steps: int) -> None:
+    """Random actions through ``steps`` steps: every view byte for byte MiniGrid's own."""
+    env = TaskEnv(resolve_task(task))
+    rng = np.random.default_rng(rng_seed)
+    view, _ = env.reset(seed=reset_seed)
+    for _ in range(steps):
         assert np.array_equal(view, MiniGridEnv.gen_obs(env.env)["image"])
         view, _, _, term, trunc, _ = env.step(int(rng.integers(6)))
         if term or trunc:
             view, _ = env.reset()
+
+
+@pytest.mark.parametrize("name", BUILTIN_TASKS)
+def test_fast_view_is_minigrids_view_byte_for_byte(name):
+    assert_fast_view_exact(name, reset_seed=3, rng_seed=1, steps=400)
 
 
 @pytest.mark.parametrize("env_id", ["MiniGrid-Dynamic-Obstacles-5x5-v0", "MiniGrid-DoorKey-5x5-v0",
                                     "MiniGrid-Fetch-5x5-N2-v0", "BabyAI-GoToLocal-v0"])
 def test_registered_ids_get_an_exact_fast_view(env_id):
     """Moving obstacles, doors, see-through-walls envs: the tracked cache stays exact."""
-    env = TaskEnv(resolve_task(env_id))
-    rng = np.random.default_rng(0)
-    view, _ = env.reset(seed=1)
-    for _ in range(300):
-        assert np.array_equal(view, MiniGridEnv.gen_obs(env.env)["image"])
-        view, _, _, term, trunc, _ = env.step(int(rng.integers(6)))
-        if term or trunc:
-            view, _ = env.reset()
+    assert_fast_view_exact(env_id, reset_seed=1, rng_seed=0, steps=300)
 
 
 def scripted_put_near() -> PutNearEnv:
