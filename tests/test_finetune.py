@@ -12,6 +12,7 @@ import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
+from esc_cli import agents, tables
 from esc_cli import finetune as ft
 from esc_cli.cli import app
 from esc_cli.networks import torch_threads
@@ -67,7 +68,7 @@ def test_dqn_target_by_hand():
     reward = torch.tensor([[1.0, 0.0]])  # (N=1, B=2)
     terminated = torch.tensor([[0.0, 1.0]])
     q_next = torch.tensor([[[0.0, 2.0, 1.0, 0.0, 0.0, 0.0], [5.0, 0, 0, 0, 0, 0]]])
-    y = ft.dqn_target(reward, terminated, q_next, gamma=0.5)
+    y = agents.dqn_target(reward, terminated, q_next, gamma=0.5)
     assert y.tolist() == [[1.0 + 0.5 * 2.0, 0.0]]  # terminal: no bootstrap
 
 
@@ -86,12 +87,13 @@ def test_embodied_targets_by_hand():
     def v_target(e):  # V_proj(e) = e_0 + 10 e_1, (N, B, d) -> (N, B, 1)
         return (e[..., :1] + 10 * e[..., 1:])
 
-    y_q = ft.embodied_q_target(reward, terminated, q_next, next_protos, prototypes, v_target,
-                               gamma=0.5)
+    y_q = agents.embodied_q_target(reward, terminated, q_next, next_protos,
+                                   lambda index: v_target(prototypes[index]).squeeze(-1),
+                                   gamma=0.5)
     # (0,0): Pi = prototype 2 -> V = 22; (0,1): terminal; (1,0): action 1 -> prototype 1 ->
     # V = 30; (1,1): action 5 -> prototype 1 -> 30
     torch.testing.assert_close(y_q, torch.tensor([[0.1 + 0.5 * 22, 10.0], [15.0, 15.0]]))
-    y_v = ft.embodied_v_target(reward, terminated, q_next, gamma=0.5)
+    y_v = agents.embodied_v_target(reward, terminated, q_next, gamma=0.5)
     torch.testing.assert_close(y_v, torch.tensor([[0.1 + 0.5 * 7, 10.0], [0.0, 1.0]]))
 
 
@@ -106,7 +108,7 @@ def test_update_moves_q_toward_its_target_and_v_toward_its_own(tiny_set):
     assert set(losses) == {"q_loss", "v_loss"}
     with torch.no_grad():  # the targets came from the (unchanged) target networks
         q_next = agent.q_target(batch["next_input"])
-        y_v = ft.embodied_v_target(batch["reward"], batch["terminated"], q_next, 0.99)
+        y_v = agents.embodied_v_target(batch["reward"], batch["terminated"], q_next, 0.99)
         e = agent.prototypes[batch["protos"]]
         old = per_seed_mse(before_v(e).squeeze(-1), y_v)
         new = per_seed_mse(agent.v(e).squeeze(-1), y_v)
@@ -199,7 +201,7 @@ def test_er_buffer_holds_the_whole_pretraining_dataset(tiny_set, tiny_dataset, m
     from esc_cli.data import open_dataset
     from esc_cli.tasks import status_from_view
 
-    monkeypatch.setattr(ft.PretrainData, "READ_ROWS", 512)  # read in 5 blocks: ids must agree
+    monkeypatch.setattr(tables.PretrainData, "READ_ROWS", 512)  # read in 5 blocks: ids must agree
     r = runner(small("er", 2), tiny_set.path)
     group = open_dataset(tiny_dataset)
     everything = r.pretrain.sample(torch.arange(len(r.pretrain))[None])  # (1, M) rows

@@ -1,0 +1,138 @@
+"""The agents: DQN's and Algorithm 2's targets, and the batched Q (and V_proj) networks.
+
+Algorithm 2 (dqn-embodied), per iteration on one batch, both targets from the target nets:
+    y      = r + gamma * V_proj(Pi(x', argmax_a' Q(x', a'; theta-)); w-)
+    y_proj = r + gamma * max_a' Q(x', a'; theta-)
+then an Adam step on (y - Q(x, a))^2 and one on (y_proj - V_proj(Pi(x, a)))^2.
+The target functions take any leading shape, so the tabular version in
+:mod:`esc_cli.diagnose` uses them too.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import TYPE_CHECKING
+
+import torch
+
+from esc_cli.domains import N_ACTIONS, VIEW
+from esc_cli.qnets import BatchedMLP, per_seed_mse
+from esc_cli.tables import ViewTable
+from esc_cli.text import TEXT_DIM, TextTable
+
+if TYPE_CHECKING:
+    from esc_cli.finetune import DQNHyper, Pretrained
+
+
+# -- targets (Algorithm 2 and DQN) -----------------------------------------------------------
+def dqn_target(reward, terminated, q_next, gamma: float):
+    """r + gamma * max_a' Q_target(x', a'); reward, terminated (N, B), q_next (N, B, 6)."""
+    return reward + gamma * (1.0 - terminated) * q_next.max(dim=-1).values
+
+
+def embodied_q_target(reward, terminated, q_next, next_protos, v_of_proto, gamma: float):
+    """Q's target r + gamma * V_proj(Pi(x', argmax_a' Q(x', a'))), from the target nets.
+
+    q_next (..., 6) = Q_target(x', .); next_protos (..., 6) = the prototype index of
+    Pi(x', a') for every a'; ``v_of_proto`` maps prototype indices (...) to V_proj's target
+    value (...): the network on the prototype's vector online, a table lookup in diagnose.
+    """
+    best = q_next.argmax(dim=-1, keepdim=True)  # (..., 1): a* = argmax_a' Q_target(x', a')
+    e_next = next_protos.gather(-1, best).squeeze(-1)  # (...): Pi(x', a*)
+    return reward + gamma * (1.0 - terminated) * v_of_proto(e_next)
+
+
+def embodied_v_target(reward, terminated, q_next, gamma: float):
+    """V_proj's target r + gamma * max_a' Q_target(x', a') (the DQN target)."""
+    return dqn_target(reward, terminated, q_next, gamma)
+
+
+# -- the agent: batched networks and their inputs ----------------------------------------------
+class Agent:
+    """Q (and V_proj) over N seeds, plus how a batch of row ids becomes network inputs."""
+
+    def __init__(self, method: str, hyper: DQNHyper, seeds: list[int], views: ViewTable,
+                 texts: TextTable | None, pretrained: Pretrained):
+        self.method, self.hyper, self.views, self.texts = method, hyper, views, texts
+        n = len(seeds)
+        x_dim = VIEW * VIEW * 3
+        if method == "dqn-vae":
+            x_dim = int(views.values["phi"].shape[1])
+        in_dim = x_dim + (TEXT_DIM if texts is not None else 0)
+        self.q = BatchedMLP(n, [in_dim, *hyper.hidden, N_ACTIONS], seeds)
+        self.q_target = copy.deepcopy(self.q)
+        self.q_opt = torch.optim.Adam(self.q.parameters(), lr=hyper.learning_rate, fused=True)
+        self.prototypes = None
+        if method == "dqn-embodied":
+            self.prototypes = pretrained.projection.prototypes  # (K, d)
+            d = self.prototypes.shape[1]
+            v_seeds = [s + 7_919_000 for s in seeds]  # a stream of its own per seed
+            self.v = BatchedMLP(n, [d, *hyper.v_hidden, 1], v_seeds)
+            self.v_target = copy.deepcopy(self.v)
+            self.v_opt = torch.optim.Adam(self.v.parameters(), lr=hyper.v_learning_rate,
+                                          fused=True)
+
+    def inputs(self, obs_views: torch.Tensor | None, obs_ids: torch.Tensor | None,
+               text_ids: torch.Tensor) -> torch.Tensor:
+        """Q's input (N, B, in): x (or phi_VAE(x)) then z; obs ids or raw views (N, B, 7, 7, 3)."""
+        if self.method == "dqn-vae":
+            x = self.views.values["phi"][obs_ids]  # (N, B, d)
+        else:
+            views = obs_views if obs_views is not None else self.views.views[obs_ids]
+            x = views.flatten(-3).float()  # (N, B, 147)
+        if self.texts is None:
+            return x
+        return torch.cat([x, self.texts.vectors[text_ids]], dim=-1)  # (N, B, 147 + 384)
+
+    def v_target_of_proto(self, index: torch.Tensor) -> torch.Tensor:
+        """V_proj's target net on prototypes ``index`` (N, B) -> (N, B)."""
+        return self.v_target(self.prototypes[index]).squeeze(-1)
+
+    def sync_targets(self) -> None:
+        self.q_target.load_state_dict(self.q.state_dict())
+        if self.method == "dqn-embodied":
+            self.v_target.load_state_dict(self.v.state_dict())
+
+    def update(self, batch: dict) -> dict[str, float]:
+        """One iteration: both targets from the target nets, then Q's step, then V_proj's."""
+        h = self.hyper
+        reward, terminated, action = batch["reward"], batch["terminated"], batch["action"]
+        with torch.no_grad():
+            q_next = self.q_target(batch["next_input"])  # (N, B, 6)
+            if self.method == "dqn-embodied":
+                y_q = embodied_q_target(reward, terminated, q_next, batch["next_protos"],
+                                        self.v_target_of_proto, h.gamma)
+                y_v = embodied_v_target(reward, terminated, q_next, h.gamma)
+            else:
+                y_q = dqn_target(reward, terminated, q_next, h.gamma)  # (N, B)
+        q_taken = self.q(batch["input"]).gather(-1, action[..., None]).squeeze(-1)  # (N, B)
+        q_loss = per_seed_mse(q_taken, y_q)
+        self.q_opt.zero_grad()
+        q_loss.backward()
+        self.q_opt.step()
+        losses = {"q_loss": q_loss.item() / len(reward)}
+        if self.method == "dqn-embodied":
+            e = self.prototypes[batch["protos"]]  # (N, B, d): Pi(x, a)
+            v_loss = per_seed_mse(self.v(e).squeeze(-1), y_v)
+            self.v_opt.zero_grad()
+            v_loss.backward()
+            self.v_opt.step()
+            losses["v_loss"] = v_loss.item() / len(reward)
+        return losses
+
+    def state(self) -> dict:
+        """Networks, target networks and optimisers (a checkpoint's agent part)."""
+        parts = {"q": self.q, "q_target": self.q_target, "q_opt": self.q_opt}
+        if self.method == "dqn-embodied":
+            parts |= {"v": self.v, "v_target": self.v_target, "v_opt": self.v_opt}
+        return {name: part.state_dict() for name, part in parts.items()}
+
+    def load_state(self, state: dict) -> None:
+        for name, part_state in state.items():
+            getattr(self, name).load_state_dict(part_state)
+
+    def weights(self) -> dict[str, torch.Tensor]:
+        out = {f"q.{k}": v.detach().contiguous() for k, v in self.q.state_dict().items()}
+        if self.method == "dqn-embodied":
+            out |= {f"v_proj.{k}": v.detach().contiguous() for k, v in self.v.state_dict().items()}
+        return out
