@@ -134,6 +134,8 @@ def train_sf(
     dataset: DatasetIn,
     vae: Annotated[Path, typer.Option(help="A vae artifact (esc train-vae): phi.")],
     gamma: Annotated[float, typer.Option(help="Discount of the successor features.")] = 0.95,
+    cumulant: Annotated[str, typer.Option(
+        help="TD cumulant: current = phi(x) (Eq. 2-3), next = phi(x') (Eq. 1).")] = "current",
     lambda_u: Annotated[float, typer.Option(help="Weight of the adversarial domain term.")] = (
         1.0
     ),
@@ -159,7 +161,8 @@ def train_sf(
     """Train domain-invariant successor features psi(x, a) (Sec. 3.2, App. A)."""
     from esc_cli import sf as stage
 
-    config = stage.SFConfig(gamma=gamma, lambda_u=lambda_u, lambda_l=lambda_l, steps=steps,
+    config = stage.SFConfig(gamma=gamma, cumulant=cumulant, lambda_u=lambda_u,
+                            lambda_l=lambda_l, steps=steps,
                             batch_size=batch_size, lr=lr, head_lr=head_lr, tau=tau,
                             hidden=hidden,
                             holdout=holdout, seed=seed)

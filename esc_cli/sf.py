@@ -3,7 +3,8 @@
 Per step, on a random mini-batch (x, a, x', Y) streamed from the zarr store:
 
 - TD: delta = phi(x) + gamma * mean_a' psi_target(x', a') - psi(x, a), with phi the frozen
-  VAE encoder mean, pi0 uniform (the exact mean over the 6 actions), psi_target a Polyak
+  VAE encoder mean (``cumulant="current"``, Eq. 2-3; ``"next"`` uses phi(x'), Eq. 1), pi0
+  uniform (the exact mean over the 6 actions), psi_target a Polyak
   copy of psi; the loss is the mean over batch and dims of delta^2.
 - MI upper bound I(psi; Y): a domain classifier q(Y | psi) learns to predict the domain;
   psi receives the classifier's gradient through a gradient-reversal layer scaled by
@@ -62,11 +63,13 @@ from esc_cli.vae import (
 MODEL_FILE = "model.safetensors"
 CHECKPOINT = "checkpoint.pt"
 FIELDS = ("obs", "action", "next_obs", "domain", "terminated")
+CUMULANTS = ("current", "next")  # phi(x) (Eq. 2-3) or phi(x') (Eq. 1)
 
 
 @dataclass(frozen=True)
 class SFConfig:
     gamma: float = 0.95
+    cumulant: str = "current"  # the cumulant of the TD target: phi(x) or phi(x')
     lambda_u: float = 1.0  # weight of the adversarial domain term (MI upper bound)
     lambda_l: float = 1.0  # weight of the JSD MI lower bound between psi and x
     steps: int = 3000
@@ -87,6 +90,9 @@ class SFConfig:
                                "least 1")
         if self.batch_size < 2:
             raise EscError(f"--batch-size {self.batch_size}: must be at least 2")
+        if self.cumulant not in CUMULANTS:
+            raise EscError(f"--cumulant {self.cumulant}: must be one of "
+                           f"{', '.join(CUMULANTS)}")
         if not 0 <= self.gamma < 1:
             raise EscError(f"--gamma {self.gamma}: must be in [0, 1)")
         for name in ("lambda_u", "lambda_l"):
@@ -129,6 +135,11 @@ def check_vae_fits(vae: Artifact, dataset: Artifact) -> None:
 
 
 # -- the losses of one step ------------------------------------------------------------------
+def cumulant_views(batch: dict, cumulant: str) -> torch.Tensor:
+    """The views whose phi is the TD cumulant: x (``current``) or x' (``next``)."""
+    return batch["next_obs"] if cumulant == "next" else batch["obs"]
+
+
 def td_target(phi: torch.Tensor, next_psi_all: torch.Tensor, terminated: torch.Tensor,
               gamma: float) -> torch.Tensor:
     """phi(x) + gamma * mean_a' psi_target(x', a'): (B,d), (B,6,d), (B,) -> (B,d)."""
@@ -220,7 +231,7 @@ def evaluate(heads: Heads, vae, held: dict, config: SFConfig, device: torch.devi
     for i in range(0, n, batch_size):
         rows = order[i:i + batch_size]
         batch = to_tensor({k: v[rows] for k, v in held.items()}, device)
-        phi = vae.encode_mean(batch["obs"])  # (b,d)
+        phi = vae.encode_mean(cumulant_views(batch, config.cumulant))  # (b,d)
         psi = heads.sf.psi(batch["obs"], batch["action"])  # (b,d)
         target = td_target(phi, heads.sf(batch["next_obs"]), batch["terminated"], config.gamma)
         td += (target - psi).pow(2).mean(-1).sum().item()
@@ -320,7 +331,7 @@ def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path 
         batches = iter(loader)
         while step < config.steps:
             batch = to_tensor(next(batches), dev)
-            phi = vae_net.encode_mean(batch["obs"])  # (B,d), frozen
+            phi = vae_net.encode_mean(cumulant_views(batch, config.cumulant))  # (B,d), frozen
             loss, parts = step_losses(heads, phi, batch, config, shuffle_gen)
             optimizer.zero_grad()
             loss.backward()

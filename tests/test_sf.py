@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -99,6 +100,20 @@ def test_step_loss_is_the_td_error_of_the_target_network(real_obs):
         delta = (phi + TINY.gamma * heads.target(batch["next_obs"]).mean(1)
                  - heads.sf.psi(batch["obs"], batch["action"]))
     assert parts["td"] == pytest.approx(delta.pow(2).mean().item(), rel=1e-5)
+
+
+def test_the_cumulant_is_phi_of_x_or_of_x_next(real_obs, tiny_dataset, tiny_vae, tiny_sf,
+                                               tmp_path):
+    obs, _ = real_obs
+    batch = {"obs": obs[:4], "next_obs": obs[1:5]}
+    assert torch.equal(sf_stage.cumulant_views(batch, "current"), obs[:4])  # Eq. 2-3
+    assert torch.equal(sf_stage.cumulant_views(batch, "next"), obs[1:5])  # Eq. 1
+    assert tiny_sf.config["cumulant"] == "current"  # the default
+    nxt, _ = train(tiny_dataset, tiny_vae, tmp_path / "next",
+                   config=dataclasses.replace(TINY, cumulant="next"))
+    assert nxt.config["cumulant"] == "next" and nxt.id != tiny_sf.id  # recorded: a new id
+    a, b = (load_file(str(art.path / "model.safetensors")) for art in (nxt, tiny_sf))
+    assert any(not torch.equal(a[k], b[k]) for k in a)  # another target, other weights
 
 
 def test_gradient_reversal_sends_the_adversary_gradient_to_psi_with_minus_lambda():
@@ -274,6 +289,7 @@ def assert_refused(args, text, out):
     (["--lambda-l", "-0.5"], "--lambda-l -0.5"),
     (["--tau", "0"], "--tau 0"),
     (["--checkpoint-every", "0"], "--checkpoint-every 0"),
+    (["--cumulant", "previous"], "--cumulant previous"),
 ])
 def test_nonsense_sizes_are_refused(tiny_dataset, tiny_vae, tmp_path, args, text):
     assert_refused(["--dataset", tiny_dataset.path, "--vae", tiny_vae.path, *args], text,
