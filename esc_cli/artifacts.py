@@ -23,7 +23,8 @@ from typing import Any
 from esc_cli import __version__
 
 # Bump a kind's schema when the layout of what it stores changes.
-SCHEMAS: dict[str, int] = {"dataset": 1, "vae": 1, "sf": 1, "set": 1, "run": 1, "report": 1}
+SCHEMAS: dict[str, int] = {"dataset": 1, "vae": 1, "sf": 1, "set": 1, "run": 1, "report": 1,
+                           "diagnosis": 1}
 MANIFEST = "manifest.json"
 PARTIAL_MARK = "partial.json"
 DEFAULT_ROOT = Path("artifacts")

@@ -260,6 +260,47 @@ def finetune(
     report(artifact, as_json, skipped)
 
 
+@app.command()
+@user_errors
+def diagnose(
+    set_: Annotated[Path, typer.Option("--set", help="A set artifact (esc build-set); its sf "
+                                       "and vae are found through its lineage.")],
+    task: Annotated[str, typer.Option(
+        help="goal, pickup-grey-box, put-near, or a registered MiniGrid/BabyAI id.")],
+    room_size: Annotated[int | None, typer.Option(
+        help="Grid size with walls, for goal / pickup-grey-box / put-near (default 8/6/6).")]
+    = None,
+    boxes: Annotated[int | None, typer.Option(help="put-near: coloured boxes (default 1).")]
+    = None,
+    max_episode_steps: Annotated[int | None, typer.Option(
+        help="Built-in tasks: steps per episode (default 100).")] = None,
+    episodes: Annotated[int, typer.Option(
+        help="Fresh greedy episodes per offline policy.")] = 400,
+    replay_episodes: Annotated[int, typer.Option(
+        help="Uniform-random episodes of the fixed replay.")] = 2000,
+    seed: Annotated[int, typer.Option(help="Seed of the replay, the episodes and the random "
+                                      "groups.")] = 0,
+    threads: Annotated[int, typer.Option(help="Torch threads.")] = 1,
+    out: Out = None,
+    force: Force = False,
+    as_json: Json = False,
+) -> None:
+    """Can this set carry value for this task? Coverage, value alignment, offline Algorithm 2."""
+    from esc_cli import diagnose as stage
+
+    config = stage.DiagnoseConfig(task=task, episodes=episodes, replay_episodes=replay_episodes,
+                                  seed=seed, room_size=room_size, boxes=boxes,
+                                  max_episode_steps=max_episode_steps)
+    if threads < 1:
+        raise EscError(f"--threads {threads}: must be at least 1")
+    artifact, skipped = stage.diagnose(config, set_, out=out, force=force, quiet=as_json,
+                                       threads=threads)
+    report(artifact, as_json, skipped)
+    if not as_json:
+        console.print(stage.read_report(artifact), markup=False, highlight=False,
+                      soft_wrap=True)
+
+
 @app.command("eval")
 @user_errors
 def eval_(

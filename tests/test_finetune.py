@@ -44,25 +44,6 @@ def runner(config: ft.FinetuneConfig, set_path=None) -> ft.Runner:
                      ft.open_pretrained(config.method, set_path))
 
 
-@pytest.fixture(scope="session")
-def tiny_set(tiny_dataset, tmp_path_factory):
-    """A real vae -> sf -> set chain on the tiny dataset, with tiny step counts."""
-    from esc_cli.embodied_set import BuildSetConfig, build_set
-    from esc_cli.sf import SFConfig, train_sf
-    from esc_cli.vae import VAEConfig, train_vae
-
-    root = tmp_path_factory.mktemp("pretrained")
-    vae, _ = train_vae(VAEConfig(latent_dim=8, hidden=32, steps=20, batch_size=64,
-                                 eval_per_domain=20), tiny_dataset.path, out=root / "vae",
-                       quiet=True, threads=1)
-    sf, _ = train_sf(SFConfig(steps=20, batch_size=64, hidden=32, head_hidden=16,
-                              eval_per_domain=20), tiny_dataset.path, vae.path,
-                     out=root / "sf", quiet=True, threads=1)
-    built, _ = build_set(BuildSetConfig(k=12, max_iter=5), tiny_dataset.path, sf.path,
-                         out=root / "set", quiet=True)
-    return built
-
-
 # -- the update targets on hand-built batches -----------------------------------------------
 def test_dqn_target_by_hand():
     reward = torch.tensor([[1.0, 0.0]])  # (N=1, B=2)
