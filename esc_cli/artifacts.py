@@ -6,6 +6,13 @@ it into place only when the stage finishes, so an interrupted stage never leaves
 that looks complete; ``manifest.json`` is the last file written and the mark of
 completeness. A partial directory remembers the id it belongs to, so a rerun of the same
 command can resume from it (collect's finished domains, a trainer's checkpoint).
+
+Integrity: the manifest lists every data file with its size and blake2b hash (``files``),
+computed when the artifact is committed. :func:`open_artifact` checks that the listed files
+are there with their sizes and that the id still matches the config (cheap: no reading);
+:func:`verify` re-hashes them (``esc verify``). A writer that has begun registers itself,
+so a user error raised mid-stage (a damaged input found while reading) removes its partial
+directory: nothing half-written stays behind (:func:`abandon_open_writers`).
 """
 
 from __future__ import annotations
@@ -27,6 +34,8 @@ SCHEMAS: dict[str, int] = {"dataset": 1, "vae": 1, "sf": 1, "set": 1, "run": 1, 
                            "diagnosis": 1}
 MANIFEST = "manifest.json"
 PARTIAL_MARK = "partial.json"
+HASH = "blake2b"  # the files' hash: hashlib.blake2b, 32-byte digest, hex
+HASH_BLOCK = 1 << 20
 DEFAULT_ROOT = Path("artifacts")
 
 
@@ -51,6 +60,37 @@ def default_out(kind: str, id_: str, root: Path = DEFAULT_ROOT) -> Path:
 def dir_bytes(path: Path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
+
+def file_hash(path: Path) -> str:
+    digest = hashlib.blake2b(digest_size=32)
+    with path.open("rb") as file:
+        while block := file.read(HASH_BLOCK):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def data_files(root: Path) -> list[str]:
+    """The artifact's data files: every file below ``root`` but its manifest, relative,
+    sorted (the order of ``files``)."""
+    return sorted(f.relative_to(root).as_posix() for f in root.rglob("*")
+                  if f.is_file() and f.name not in (MANIFEST, MANIFEST + ".tmp", PARTIAL_MARK))
+
+
+def file_list(root: Path) -> dict[str, dict]:
+    """``files`` of a manifest: relative path -> {bytes, blake2b}."""
+    return {name: {"bytes": (root / name).stat().st_size, HASH: file_hash(root / name)}
+            for name in data_files(root)}
+
+
+def damaged(path: Path, what: str, rebuild: str = "build it again") -> EscError:
+    """The one line for a damaged artifact, naming what is wrong and how to go on."""
+    return EscError(f"{path}: is damaged: {what}; run `esc verify {path}` to see every "
+                    f"damaged file, and {rebuild}")
+
+
+REBUILD = {"dataset": "collect it again", "vae": "train it again", "sf": "train it again",
+           "set": "build it again", "run": "run finetune again", "report": "run eval again",
+           "diagnosis": "run diagnose again"}
 
 @dataclass
 class Artifact:
@@ -79,18 +119,32 @@ class Artifact:
     def inputs(self) -> dict:
         return self.manifest.get("inputs", {})
 
+    def check_hash(self, name: str) -> None:
+        """For a small file a stage reads whole anyway (weights, prototypes, curves): its hash
+        against the manifest's, so a flipped byte is refused, not used. Nothing to check in
+        a manifest from before ``files``."""
+        entry = self.manifest.get("files", {}).get(name)
+        if entry is not None and file_hash(self.path / name) != entry[HASH]:
+            raise damaged(self.path, f"{name} does not match its hash",
+                          REBUILD.get(self.kind, "build it again"))
+
     def input_artifact(self, kind: str) -> Artifact:
         """Open the input of ``kind`` this artifact was made from (lineage walk)."""
         if kind not in self.inputs:
             raise EscError(f"{self.path}: this {self.kind} artifact has no '{kind}' input")
         ref = self.inputs[kind]
-        found = open_artifact(Path(ref["path"]), kind=kind)
+        found = open_artifact(input_path(ref), kind=kind)
         if found.id != ref["id"]:
             raise EscError(
                 f"{ref['path']}: holds {kind} {found.id[:12]}, but {self.path} was made from "
                 f"{ref['id'][:12]}; point it at the artifact it was built from"
             )
         return found
+
+
+def input_path(ref: dict) -> Path:
+    """Where a manifest's input reference points."""
+    return Path(ref["path"])
 
 
 def read_manifest(path: Path) -> dict | None:
@@ -129,7 +183,30 @@ def open_artifact(path: Path | str, kind: str | None = None) -> Artifact:
             f"{path}: {manifest['kind']} schema {manifest['schema']}, this esc reads schema "
             f"{expected}; rebuild it with this version"
         )
+    check_intact(path, manifest)
     return Artifact(path, manifest)
+
+
+def expected_id(manifest: dict) -> str:
+    inputs = {k: ref.get("id") for k, ref in manifest.get("inputs", {}).items()}
+    return artifact_id(manifest["kind"], manifest["config"], inputs)
+
+
+def check_intact(path: Path, manifest: dict) -> None:
+    """The cheap checks on open: the id still matches the config, and every listed file is
+    there with its size. Manifests from before ``files`` existed pass on the first alone."""
+    rebuild = REBUILD.get(manifest["kind"], "build it again")
+    if expected_id(manifest) != manifest["id"]:
+        raise damaged(path, "manifest.json was edited: its id no longer matches its config "
+                      "and inputs", rebuild)
+    for name, entry in manifest.get("files", {}).items():
+        file = path / name
+        if not file.is_file():
+            raise damaged(path, f"{name} is missing", rebuild)
+        size = file.stat().st_size
+        if size != entry["bytes"]:
+            raise damaged(path, f"{name} has {size:,} bytes, its manifest says "
+                          f"{entry['bytes']:,}", rebuild)
 
 
 def _partial_dir(out: Path) -> Path:
@@ -189,6 +266,7 @@ class ArtifactWriter:
     def begin(self) -> Path:
         """Create (or resume) the partial directory and return it."""
         self._check_writable()
+        _OPEN_WRITERS.add(self)
         if self.partial.exists():
             mark = self._read_mark()
             if mark.get("id") != self.id or self.force:
@@ -249,6 +327,7 @@ class ArtifactWriter:
         """Write the manifest last and rename the partial directory into place."""
         (self.partial / PARTIAL_MARK).unlink(missing_ok=True)
         manifest = self.manifest()
+        manifest["files"] = file_list(self.partial)
         manifest["bytes"] = dir_bytes(self.partial)
         tmp = self.partial / (MANIFEST + ".tmp")
         tmp.write_text(json.dumps(manifest, indent=2, default=str) + "\n")
@@ -261,8 +340,97 @@ class ArtifactWriter:
             shutil.rmtree(trash, ignore_errors=True)
         else:
             os.replace(self.partial, self.out)
+        _OPEN_WRITERS.discard(self)
         return Artifact(self.out, manifest)
 
     def abandon(self) -> None:
         """Remove the partial directory (for failures that leave nothing worth resuming)."""
         shutil.rmtree(self.partial, ignore_errors=True)
+        _OPEN_WRITERS.discard(self)
+
+    __hash__ = object.__hash__  # writers are tracked by identity in _OPEN_WRITERS
+
+
+_OPEN_WRITERS: set[ArtifactWriter] = set()
+
+
+def abandon_open_writers() -> None:
+    """Remove the partial directory of every writer that has begun and not committed: a
+    user error stopped its stage (the CLI calls this before printing the error)."""
+    for writer in list(_OPEN_WRITERS):
+        writer.abandon()
+
+
+# -- esc verify ------------------------------------------------------------------------------
+@dataclass
+class Verified:
+    """What ``esc verify`` found for one artifact: one row per file."""
+
+    path: Path
+    kind: str
+    id: str
+    rows: list[tuple[str, str]]  # (file, ok | missing | changed | unexpected | edited)
+
+    @property
+    def ok(self) -> bool:
+        return all(status == "ok" for _, status in self.rows)
+
+    def as_json(self) -> dict:
+        return {"path": str(self.path), "kind": self.kind, "id": self.id, "ok": self.ok,
+                "files": {name: status for name, status in self.rows}}
+
+
+def verify_one(path: Path) -> Verified:
+    """Re-hash every file of the artifact at ``path`` against its manifest's ``files``."""
+    path = Path(path)
+    manifest = read_manifest(path) if path.is_dir() else None
+    if manifest is None or not {"kind", "id", "config"} <= set(manifest):
+        raise EscError(f"{path}: has no readable manifest.json; pass an artifact directory")
+    if "files" not in manifest:
+        raise EscError(f"{path}: its manifest lists no files (written before esc recorded "
+                       "hashes), so there is nothing to verify against; rebuild it to get them")
+    rows = []
+    if expected_id(manifest) != manifest["id"]:
+        rows.append((MANIFEST, "edited"))
+    listed = manifest["files"]
+    for name, entry in listed.items():
+        file = path / name
+        if not file.is_file():
+            rows.append((name, "missing"))
+        elif file.stat().st_size != entry["bytes"] or file_hash(file) != entry[HASH]:
+            rows.append((name, "changed"))
+        else:
+            rows.append((name, "ok"))
+    rows += [(name, "unexpected") for name in data_files(path) if name not in listed]
+    return Verified(path, manifest["kind"], manifest["id"], rows)
+
+
+def verify(path: Path, inputs: bool = False) -> list[Verified]:
+    """``path`` and, with ``inputs``, every artifact upstream of it, each once."""
+    results: list[Verified] = []
+    seen: set[str] = set()
+    todo = [Path(path)]
+    while todo:
+        current = todo.pop(0)
+        result = verify_one(current)
+        if result.id in seen:
+            continue
+        seen.add(result.id)
+        results.append(result)
+        if inputs:
+            manifest = read_manifest(current) or {}
+            todo += [input_path(ref) for ref in manifest.get("inputs", {}).values()]
+    return results
+
+
+def verify_inputs(paths: list[Path]) -> None:
+    """``--verify-inputs``: the full hash of these artifacts and their lineage; EscError
+    naming the first damaged file."""
+    for path in paths:
+        for result in verify(path, inputs=True):
+            bad = [(name, status) for name, status in result.rows if status != "ok"]
+            if bad:
+                name, status = bad[0]
+                more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+                raise damaged(result.path, f"{name} is {status}{more}",
+                              REBUILD.get(result.kind, "build it again"))

@@ -11,8 +11,8 @@ from typing import Annotated
 
 import typer
 
-from esc_cli.artifacts import EscError, open_artifact
-from esc_cli.console import console, report, summary_table
+from esc_cli.artifacts import EscError, abandon_open_writers, open_artifact, verify_inputs
+from esc_cli.console import console, report, summary_table, verify_table
 
 app = typer.Typer(
     help="esc: pre-train an embodied set on MiniGrid and reuse it to learn new tasks.",
@@ -36,6 +36,9 @@ Holdout = Annotated[float, typer.Option(help="Held-out fraction of each domain."
 CheckpointEvery = Annotated[int, typer.Option(help="Steps between checkpoints.")]
 Resume = Annotated[bool, typer.Option(help="Continue an interrupted run.")]
 Threads = Annotated[int, typer.Option(help="Torch CPU threads (0: torch's default).")]
+VerifyInputs = Annotated[bool, typer.Option(
+    "--verify-inputs",
+    help="First re-hash every input artifact and its lineage (as esc verify --inputs).")]
 
 
 def user_errors(fn):
@@ -46,6 +49,7 @@ def user_errors(fn):
         try:
             return fn(*args, **kwargs)
         except EscError as err:
+            abandon_open_writers()  # a stage stopped by bad input leaves nothing behind
             console.print(f"[red]error:[/red] {err}", highlight=False, soft_wrap=True)
             raise typer.Exit(2) from None
 
@@ -64,6 +68,28 @@ def info(
         sys.stdout.write(json.dumps(artifact.manifest, indent=2, default=str) + "\n")
     else:
         console.print(summary_table(artifact))
+
+
+@app.command()
+@user_errors
+def verify(
+    path: Annotated[Path, typer.Argument(help="An artifact directory.")],
+    inputs: Annotated[bool, typer.Option(
+        "--inputs", help="Also every artifact upstream of it, through its lineage.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Re-hash an artifact's files against its manifest: ok, missing, changed, unexpected."""
+    from esc_cli.artifacts import verify as run_verify
+
+    results = run_verify(path, inputs=inputs)
+    if as_json:
+        sys.stdout.write(json.dumps({"ok": all(r.ok for r in results),
+                                     "artifacts": [r.as_json() for r in results]},
+                                    indent=2) + "\n")
+    else:
+        console.print(verify_table(results))
+    if not all(r.ok for r in results):
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -111,12 +137,16 @@ def train_vae(
     checkpoint_every: CheckpointEvery = 500,
     resume: Resume = False,
     threads: Threads = 0,
+    verify_inputs_: VerifyInputs = False,
     out: Out = None,
     force: Force = False,
     as_json: Json = False,
 ) -> None:
     """Train the VAE that maps a view x to features phi (Sec. 3.1)."""
     from esc_cli import vae as stage
+
+    if verify_inputs_:
+        verify_inputs([dataset])
 
     config = stage.VAEConfig(latent_dim=latent_dim, hidden=hidden, steps=steps,
                              batch_size=batch_size, lr=lr, beta=beta, seed=seed,
@@ -154,12 +184,16 @@ def train_sf(
     checkpoint_every: CheckpointEvery = 500,
     resume: Resume = False,
     threads: Threads = 0,
+    verify_inputs_: VerifyInputs = False,
     out: Out = None,
     force: Force = False,
     as_json: Json = False,
 ) -> None:
     """Train domain-invariant successor features psi(x, a) (Sec. 3.2, App. A)."""
     from esc_cli import sf as stage
+
+    if verify_inputs_:
+        verify_inputs([dataset, vae])
 
     config = stage.SFConfig(gamma=gamma, cumulant=cumulant, lambda_u=lambda_u,
                             lambda_l=lambda_l, steps=steps,
@@ -189,12 +223,16 @@ def build_set(
     init: Annotated[str, typer.Option(help="Start: auto (k-means++ while cheap, else random "
                                            "pairs by count), k-means++ or random.")] = "auto",
     device: Device = "cpu",
+    verify_inputs_: VerifyInputs = False,
     out: Out = None,
     force: Force = False,
     as_json: Json = False,
 ) -> None:
     """Cluster successor features into the embodied set of prototypes (Algorithm 1)."""
     from esc_cli import embodied_set as stage
+
+    if verify_inputs_:
+        verify_inputs([dataset, sf])
 
     config = stage.BuildSetConfig(k=k, fit_samples=fit_samples, seed=seed, max_iter=max_iter,
                                   tol=tol, init=init)
@@ -231,12 +269,16 @@ def finetune(
     threads: Annotated[int, typer.Option(help="Torch threads (small nets: 1 is fastest).")] = 1,
     resume: Annotated[bool, typer.Option(
         help="Continue an interrupted run from its last evaluation's checkpoint.")] = False,
+    verify_inputs_: VerifyInputs = False,
     out: Out = None,
     force: Force = False,
     as_json: Json = False,
 ) -> None:
     """Train downstream agents: dqn-embodied (Algorithm 2) and the baselines."""
     from esc_cli import finetune as stage
+
+    if verify_inputs_:
+        verify_inputs([set_] if set_ else [])
 
     overrides = {}
     for item in hp or []:
@@ -281,12 +323,16 @@ def diagnose(
     seed: Annotated[int, typer.Option(help="Seed of the replay, the episodes and the random "
                                       "groups.")] = 0,
     threads: Annotated[int, typer.Option(help="Torch threads.")] = 1,
+    verify_inputs_: VerifyInputs = False,
     out: Out = None,
     force: Force = False,
     as_json: Json = False,
 ) -> None:
     """Can this set carry value for this task? Coverage, value alignment, offline Algorithm 2."""
     from esc_cli import diagnose as stage
+
+    if verify_inputs_:
+        verify_inputs([set_])
 
     config = stage.DiagnoseConfig(task=task, episodes=episodes, replay_episodes=replay_episodes,
                                   seed=seed, room_size=room_size, boxes=boxes,
@@ -320,12 +366,16 @@ def eval_(
         int, typer.Option(help="Bootstrap resamples of the seeds (B).")
     ] = 2000,
     seed: Annotated[int, typer.Option(help="Seed of the bootstrap resampling.")] = 0,
+    verify_inputs_: VerifyInputs = False,
     out: Out = None,
     force: Force = False,
     as_json: Json = False,
 ) -> None:
     """Compare runs of one task: curves with bootstrap bands and a summary table."""
     from esc_cli import report as stage
+
+    if verify_inputs_:
+        verify_inputs(list(runs or []))
 
     config = stage.EvalConfig(
         threshold=threshold, bootstrap_samples=bootstrap_samples, seed=seed

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec, BloscShuffle
+from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec
 
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, dir_bytes
 from esc_cli.console import progress
@@ -115,7 +115,9 @@ def _create_store(path: Path, config: CollectConfig, specs: list[dict]) -> zarr.
             shape=(n, *shape),
             chunks=(min(CHUNK, n), *shape),
             dtype=dtype,
-            compressors=[BloscCodec(cname="zstd", clevel=3, shuffle=BloscShuffle.shuffle)],
+            # crc32c after compression: a damaged chunk fails the moment it is read
+            compressors=[BloscCodec(cname="zstd", clevel=3, shuffle=BloscShuffle.shuffle),
+                         Crc32cCodec()],
             fill_value=0,
         )
     group.attrs.update(

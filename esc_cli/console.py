@@ -76,3 +76,26 @@ def report(artifact: Artifact, as_json: bool, skipped: bool = False) -> None:
             "with this config; skipped (--force redoes it)"
         )
     console.print(summary_table(artifact))
+
+
+STATUS_STYLE = {"ok": "green", "missing": "red", "changed": "red", "unexpected": "yellow",
+                "edited": "red"}
+
+
+def verify_table(results) -> Table:
+    """``esc verify``: one row per file of each artifact (a list of artifacts.Verified)."""
+    ok = all(r.ok for r in results)
+    table = Table(title="verify: " + ("every file matches" if ok else "damage found"))
+    for column in ("artifact", "kind", "file", "status"):
+        table.add_column(column)
+    for result in results:
+        bad = [(name, status) for name, status in result.rows if status != "ok"]
+        fine = len(result.rows) - len(bad)
+        for name, status in bad:
+            style = STATUS_STYLE[status]
+            table.add_row(str(result.path), result.kind, name, f"[{style}]{status}[/{style}]")
+        if fine:
+            table.add_row(str(result.path), result.kind,
+                          f"{fine} other files" if bad else f"all {fine} files",
+                          "[green]ok[/green]")
+    return table

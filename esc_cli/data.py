@@ -10,6 +10,9 @@
   read in a background thread while the current one is consumed. Its position is a small
   tuple (epoch, round, batch), so a checkpoint can resume it exactly.
 - :func:`iter_batches` walks rows in order (build-set streams all samples with it).
+
+Every read goes through :func:`read_rows`, which turns a chunk that fails to decode or fails
+its crc32c checksum into one line naming the dataset, the chunk file and the fix.
 """
 
 from __future__ import annotations
@@ -17,11 +20,12 @@ from __future__ import annotations
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import zarr
 
-from esc_cli.artifacts import Artifact, EscError, open_artifact
+from esc_cli.artifacts import Artifact, EscError, damaged, open_artifact
 
 OBS_SHAPE = (7, 7, 3)
 REQUIRED = {"obs": OBS_SHAPE, "next_obs": OBS_SHAPE, "action": (), "domain": (),
@@ -67,7 +71,32 @@ def split(n_domains: int, samples_per_domain: int, holdout: float) -> tuple[list
 
 
 def read_rows(group: zarr.Group, start: int, stop: int, fields: tuple[str, ...]) -> dict:
-    return {name: group[name][start:stop] for name in fields}
+    out = {}
+    for name in fields:
+        try:
+            out[name] = group[name][start:stop]
+        except Exception as err:  # noqa: BLE001 - a chunk that does not decode is damage
+            raise damaged_chunk(group, name, start, stop, err) from None
+    return out
+
+
+def damaged_chunk(group: zarr.Group, name: str, start: int, stop: int,
+                  err: Exception) -> EscError:
+    """The one line for a failed read: find the first chunk of rows start:stop that does not
+    decode, and name its file."""
+    array = group[name]
+    rows = array.chunks[0]
+    bad = start // rows
+    for index in range(start // rows, -(-stop // rows)):
+        try:
+            array[index * rows:(index + 1) * rows]
+        except Exception:  # noqa: BLE001
+            bad = index
+            break
+    key = array.metadata.chunk_key_encoding.encode_chunk_key((bad, *[0] * (array.ndim - 1)))
+    store = Path(str(group.store.root))
+    reason = "fails its checksum" if "checksum" in str(err) else f"does not decode ({err})"
+    return damaged(store.parent, f"{store.name}/{name}/{key} {reason}", "collect it again")
 
 
 def iter_batches(group: zarr.Group, batch_size: int, start: int = 0, stop: int | None = None,

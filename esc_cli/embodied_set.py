@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
+from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, damaged, open_artifact
 from esc_cli.console import progress
 from esc_cli.data import iter_batches, open_dataset
 from esc_cli.projection import Projection
@@ -335,9 +335,9 @@ def load_set(set_artifact: Artifact | str | Path) -> tuple[torch.Tensor, torch.T
     if set_artifact.kind != "set":
         raise EscError(f"{set_artifact.path}: is a {set_artifact.kind} artifact, not a set")
     path = set_artifact.path / SET_FILE
+    set_artifact.check_hash(SET_FILE)
     try:
         tensors = load_file(str(path))
         return tensors["prototypes"], tensors["counts"]
     except Exception as err:  # noqa: BLE001 - missing or damaged file
-        raise EscError(f"{path}: cannot read the prototypes ({err}); build the set again") \
-            from None
+        raise damaged(set_artifact.path, f"{SET_FILE} cannot be read ({err})") from None

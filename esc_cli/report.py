@@ -71,6 +71,7 @@ def read_run_curves(run: Artifact) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     path = run.path / "curves.csv"
     if not path.is_file():
         raise EscError(f"{run.path}: has no curves.csv; the run artifact is damaged")
+    run.check_hash("curves.csv")
     with path.open(newline="") as file:
         reader = csv.DictReader(file)
         missing = [c for c in RUN_COLUMNS if c not in (reader.fieldnames or [])]

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
+from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, damaged, open_artifact
 from esc_cli.console import progress
 from esc_cli.data import OBS_SHAPE, LoaderState, RandomBatches, iter_batches, open_dataset, split
 from esc_cli.networks import CATEGORIES, CHANNELS, VAE, torch_threads
@@ -131,12 +131,14 @@ def load_trained(artifact: Artifact | str | Path, kind: str, build) -> tuple[Art
         raise EscError(f"{artifact.path}: is a {artifact.kind} artifact, not a {kind}")
     weights = artifact.path / MODEL_FILE
     if not weights.is_file():
-        raise EscError(f"{artifact.path}: has no {MODEL_FILE}; the {kind} artifact is damaged")
+        raise damaged(artifact.path, f"{MODEL_FILE} is missing", "train it again")
+    artifact.check_hash(MODEL_FILE)
     model = build(artifact.config)
     try:
         model.load_state_dict(load_file(str(weights)))
     except Exception as err:  # noqa: BLE001 - any failure here means damaged weights
-        raise EscError(f"{weights}: cannot load the {kind} weights ({err})") from None
+        raise damaged(artifact.path, f"{MODEL_FILE} cannot be loaded ({err})",
+                      "train it again") from None
     return artifact, model
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 
 import pytest
@@ -42,3 +43,21 @@ def tiny_set(tiny_dataset, tmp_path_factory):
     built, _ = build_set(BuildSetConfig(k=12, max_iter=5), tiny_dataset.path, sf.path,
                          out=root / "set", quiet=True)
     return built
+
+
+@pytest.fixture
+def edit_manifest():
+    """``edit_manifest(path, edit)``: see :func:`rewrite_manifest`."""
+    return rewrite_manifest
+
+
+def rewrite_manifest(path, edit) -> None:
+    """Change an artifact's manifest by hand as a *consistent* other artifact would have it:
+    ``edit(manifest)``, then the id recomputed from the edited config (a hand edit that
+    leaves the old id is damage, tested on its own)."""
+    from esc_cli.artifacts import expected_id
+
+    manifest = json.loads((path / "manifest.json").read_text())
+    edit(manifest)
+    manifest["id"] = expected_id(manifest)
+    (path / "manifest.json").write_text(json.dumps(manifest))

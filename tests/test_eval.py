@@ -292,11 +292,26 @@ def test_not_a_run_is_refused(tmp_path, runs):
     ],
 )
 def test_damaged_curves_are_refused(tmp_path, runs, content, message):
-    bad = make_run(tmp_path / "runs", "dqn", [[0, 0, 0, 1]], name="bad", first_seed=50)
-    (bad.path / "curves.csv").write_text(content)
+    """A curves.csv written wrong (its hash in the manifest is of the bad content)."""
+    writer = ArtifactWriter("run", {"method": "dqn", "task": "put-near", "text_dim": 384,
+                                    "seed": 50, "seeds": 1}, out=tmp_path / "runs" / "bad")
+    (writer.begin() / "curves.csv").write_text(content)
+    bad = writer.commit()
     out = tmp_path / "r"
     assert_refused(invoke_eval(runs["dqn-embodied"].path, bad.path, "--out", out), message,
                    tmp_path, out)
+
+
+@pytest.mark.parametrize("damage, message", [
+    (lambda data: data.replace(b"0.75", b"0.25"), "curves.csv does not match its hash"),
+    (lambda data: data[:40], "curves.csv has 40 bytes, its manifest says"),
+])
+def test_curves_changed_after_the_run_are_refused(tmp_path, runs, damage, message):
+    path = runs["dqn-embodied"].path / "curves.csv"
+    path.write_bytes(damage(path.read_bytes()))
+    out = tmp_path / "r"
+    assert_refused(invoke_eval(runs["dqn-embodied"].path, runs["dqn"].path, "--out", out),
+                   message, tmp_path, out)
 
 
 @pytest.mark.parametrize(

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 
 import pytest
@@ -258,12 +257,11 @@ def test_interrupted_run_resumes_bit_identically(tiny_dataset, tiny_vae, tiny_sf
     assert resumed.metrics["mi_jsd"] == tiny_sf.metrics["mi_jsd"]
 
 
-def test_a_vae_of_another_observation_layout_is_refused(tiny_dataset, tiny_vae, tmp_path):
+def test_a_vae_of_another_observation_layout_is_refused(tiny_dataset, tiny_vae, tmp_path,
+                                                        edit_manifest):
     other = tmp_path / "other_vae"
     shutil.copytree(tiny_vae.path, other)
-    manifest = json.loads((other / "manifest.json").read_text())
-    manifest["config"]["obs_shape"] = [5, 5, 3]
-    (other / "manifest.json").write_text(json.dumps(manifest))
+    edit_manifest(other, lambda m: m["config"].update(obs_shape=[5, 5, 3]))
     with pytest.raises(EscError, match="trained on views of shape"):
         sf_stage.train_sf(TINY, tiny_dataset.path, other, out=tmp_path / "sf", quiet=True)
     assert not (tmp_path / "sf").exists() and not (tmp_path / ".sf.partial").exists()
@@ -307,8 +305,8 @@ def test_wrong_kind_or_incomplete_inputs_are_refused(tiny_dataset, tiny_vae, tin
     no_weights = tmp_path / "no_weights"
     shutil.copytree(tiny_vae.path, no_weights)
     (no_weights / "model.safetensors").unlink()
-    assert_refused(["--dataset", tiny_dataset.path, "--vae", no_weights], "no model.safetensors",
-                   out)
+    assert_refused(["--dataset", tiny_dataset.path, "--vae", no_weights],
+                   "model.safetensors is missing", out)
     unfinished = tmp_path / "unfinished"
     shutil.copytree(tiny_vae.path, unfinished)
     (unfinished / "manifest.json").unlink()

@@ -158,7 +158,7 @@ def test_wrong_or_incomplete_dataset_is_refused(tiny_dataset, tiny_vae, tmp_path
     broken = tmp_path / "broken"
     broken.mkdir()
     shutil.copy(tiny_dataset.path / "manifest.json", broken / "manifest.json")
-    assert_one_line_error(run_cli("--dataset", broken, "--out", out), "no data.zarr")
+    assert_one_line_error(run_cli("--dataset", broken, "--out", out), "is damaged: data.zarr/")
     half = tmp_path / "half"
     shutil.copytree(tiny_dataset.path, half)
     (half / "manifest.json").unlink()
@@ -181,5 +181,5 @@ def test_load_vae_refuses_a_damaged_artifact(tiny_vae, tmp_path):
     copy = tmp_path / "copy"
     shutil.copytree(tiny_vae.path, copy)
     (copy / "model.safetensors").unlink()
-    with pytest.raises(EscError, match="no model.safetensors"):
+    with pytest.raises(EscError, match="model.safetensors is missing"):
         vae_stage.load_vae(copy)
