@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from esc_cli.agents import dqn_target, embodied_q_target, embodied_v_target
-from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
+from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, input_path, open_artifact
 from esc_cli.console import progress
 from esc_cli.domains import N_ACTIONS
 from esc_cli.networks import torch_threads
@@ -275,11 +275,11 @@ def pretrain_distance(set_art: Artifact, sf_net, projection, samples: int) -> fl
     from esc_cli.embodied_set import distinct
     from esc_cli.vae import dataset_layout, eval_ranges, read_ranges
 
-    try:
-        sf_art = set_art.input_artifact("sf")
-        dataset = sf_art.input_artifact("dataset")
-    except EscError:
-        return None
+    sf_art = set_art.input_artifact("sf")
+    ref = sf_art.inputs.get("dataset")
+    if ref is None or not input_path(ref).exists():
+        return None  # the dataset is elsewhere: the gap is not measured (a damaged one is refused)
+    dataset = sf_art.input_artifact("dataset")
     n_domains, _, _, heldout = dataset_layout(dataset, float(sf_art.config["holdout"]))
     per_domain = -(-samples // n_domains)
     held = read_ranges(open_dataset(dataset), eval_ranges(heldout, per_domain),
