@@ -123,7 +123,7 @@ class Artifact:
         """For a small file a stage reads whole anyway (weights, prototypes, curves): its hash
         against the manifest's, so a flipped byte is refused, not used. Nothing to check in
         a manifest from before ``files``."""
-        entry = self.manifest.get("files", {}).get(name)
+        entry = listed_files(self.manifest).get(name)
         if entry is not None and file_hash(self.path / name) != entry[HASH]:
             raise damaged(self.path, f"{name} does not match its hash",
                           REBUILD.get(self.kind, "build it again"))
@@ -192,6 +192,13 @@ def expected_id(manifest: dict) -> str:
     return artifact_id(manifest["kind"], manifest["config"], inputs)
 
 
+def listed_files(manifest: dict) -> dict:
+    """The manifest's ``files`` (path -> {bytes, blake2b}); empty for a manifest written
+    before files were listed (early reports held a plain list of names there)."""
+    files = manifest.get("files")
+    return files if isinstance(files, dict) else {}
+
+
 def check_intact(path: Path, manifest: dict) -> None:
     """The cheap checks on open: the id still matches the config, and every listed file is
     there with its size. Manifests from before ``files`` existed pass on the first alone."""
@@ -199,7 +206,7 @@ def check_intact(path: Path, manifest: dict) -> None:
     if expected_id(manifest) != manifest["id"]:
         raise damaged(path, "manifest.json was edited: its id no longer matches its config "
                       "and inputs", rebuild)
-    for name, entry in manifest.get("files", {}).items():
+    for name, entry in listed_files(manifest).items():
         file = path / name
         if not file.is_file():
             raise damaged(path, f"{name} is missing", rebuild)
@@ -386,7 +393,7 @@ def verify_one(path: Path) -> Verified:
     manifest = read_manifest(path) if path.is_dir() else None
     if manifest is None or not {"kind", "id", "config"} <= set(manifest):
         raise EscError(f"{path}: has no readable manifest.json; pass an artifact directory")
-    if "files" not in manifest:
+    if not listed_files(manifest):
         raise EscError(f"{path}: its manifest lists no files (written before esc recorded "
                        "hashes), so there is nothing to verify against; rebuild it to get them")
     rows = []

@@ -366,6 +366,8 @@ def eval_(
         int, typer.Option(help="Bootstrap resamples of the seeds (B).")
     ] = 2000,
     seed: Annotated[int, typer.Option(help="Seed of the bootstrap resampling.")] = 0,
+    min_seeds: Annotated[int, typer.Option(
+        help="Seeds per method below which no verdict (ahead/behind) is given.")] = 10,
     verify_inputs_: VerifyInputs = False,
     out: Out = None,
     force: Force = False,
@@ -378,7 +380,8 @@ def eval_(
         verify_inputs(list(runs or []))
 
     config = stage.EvalConfig(
-        threshold=threshold, bootstrap_samples=bootstrap_samples, seed=seed
+        threshold=threshold, bootstrap_samples=bootstrap_samples, seed=seed,
+        min_seeds=min_seeds,
     )
     artifact, skipped = stage.evaluate(config, list(runs or []), out=out, force=force)
     report(artifact, as_json, skipped)

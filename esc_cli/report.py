@@ -4,13 +4,14 @@ Each run artifact (made by ``esc finetune``) holds ``curves.csv``: one row per s
 evaluation (``seed, step, success_rate, mean_return``). Runs are grouped by their method;
 two different run artifacts of one method are pooled (their seeds are joined) when they
 are the same experiment on different seeds. For every method the seeds form a matrix
-``success (seeds, evals)``; its mean over seeds is the curve, and a percentile bootstrap
-over seeds (resample the seeds with replacement, B times, fixed seed) gives the 95% band,
-the interval of the final success and of the AUC.
+``success (seeds, evals)``; its mean over seeds is the curve. :mod:`esc_cli.stats` gives
+the 95% bootstrap intervals over seeds (SciPy, BCa where defined) of the curve, the final
+success, the AUC and their IQMs, and the probability of improvement of dqn-embodied over
+each baseline; verdicts need ``min_seeds`` seeds per method.
 
-The report artifact holds ``curves.png``, ``curves.csv``, ``summary.json`` and
-``summary.md``. :func:`summary_markdown` turns a ``summary.json`` dict back into the
-markdown (table and sentences), so the pipeline can print it.
+The report artifact holds ``curves.png``, ``profiles.png``, ``curves.csv``,
+``summary.json`` and ``summary.md``. :func:`summary_markdown` turns a ``summary.json`` dict
+back into the markdown (table and sentences), so the pipeline can print it.
 """
 
 from __future__ import annotations
@@ -24,14 +25,15 @@ from pathlib import Path
 
 import numpy as np
 
+from esc_cli import stats
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
 
 METHOD = "dqn-embodied"  # the method the sentences compare against each baseline
 METHOD_ORDER = ["dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text"]  # table and plot order
-CONFIDENCE = 0.95  # two-sided percentile interval
+CONFIDENCE = stats.CONFIDENCE  # two-sided bootstrap intervals
 RUN_COLUMNS = ("seed", "step", "success_rate", "mean_return")
 CURVE_COLUMNS = ("method", "step", "mean", "ci_low", "ci_high", "seeds")
-FILES = ("curves.png", "curves.csv", "summary.json", "summary.md")
+FILES = ("curves.png", "profiles.png", "curves.csv", "summary.json", "summary.md")
 # Run config keys that define the task: runs must agree on every one of them that is present
 # (the task's name, or its resolved spec as a dict, and the task's size options).
 TASK_KEYS = ("task", "task_params", "size", "room_size", "boxes", "max_steps",
@@ -43,6 +45,7 @@ class EvalConfig:
     threshold: float = 0.5  # success rate whose first crossing gives steps_to_threshold
     bootstrap_samples: int = 2000  # B, resamples of the seeds
     seed: int = 0  # seed of the bootstrap resampling
+    min_seeds: int = 10  # seeds per method below which no verdict is given
 
     def validate(self) -> None:
         if not (math.isfinite(self.threshold) and 0.0 <= self.threshold <= 1.0):
@@ -51,6 +54,8 @@ class EvalConfig:
             raise EscError(f"--bootstrap-samples {self.bootstrap_samples}: must be at least 1")
         if self.seed < 0:
             raise EscError(f"--seed {self.seed}: must be 0 or more")
+        if self.min_seeds < 1:
+            raise EscError(f"--min-seeds {self.min_seeds}: must be at least 1")
 
 
 @dataclass
@@ -183,26 +188,9 @@ def load_runs(paths: list[Path]) -> tuple[str, dict[str, MethodCurves]]:
 
 
 # -- statistics ----------------------------------------------------------------------------
-def bootstrap_seed_means(success: np.ndarray, samples: int, rng: np.random.Generator) -> np.ndarray:
-    """Means over seeds of ``samples`` resamples of the seeds (rows), with replacement.
-
-    success: (n_seeds, n_evals) -> (samples, n_evals). A resample is drawn as how often each
-    seed is picked (a multinomial count), the same resample for every evaluation step.
-    """
-    n_seeds = success.shape[0]
-    counts = rng.multinomial(n_seeds, np.full(n_seeds, 1.0 / n_seeds), size=samples)  # (B, n)
-    return counts @ success / n_seeds  # (B, n_evals)
-
-
-def percentile_interval(boot: np.ndarray, confidence: float = CONFIDENCE) -> tuple:
-    """The percentile interval of bootstrap statistics along axis 0."""
-    tail = 100.0 * (1.0 - confidence) / 2.0
-    low, high = np.percentile(boot, [tail, 100.0 - tail], axis=0)
-    return low, high
-
-
 def method_rng(seed: int, method: str) -> np.random.Generator:
-    """Each method's own stream, so adding a run of another method changes no number."""
+    """Each method's (and statistic's) own stream, so adding a run of another method
+    changes no number."""
     return np.random.default_rng([seed, zlib.crc32(method.encode())])
 
 
@@ -212,41 +200,72 @@ def steps_to_threshold(steps: np.ndarray, mean: np.ndarray, threshold: float) ->
     return int(steps[reached[0]]) if reached.size else None
 
 
+def eval_episodes(curves: MethodCurves) -> int | None:
+    """Episodes per evaluation of the method's runs (None if a run does not say)."""
+    counts = {run.config.get("eval_episodes") for run in curves.runs}
+    return counts.pop() if len(counts) == 1 and None not in counts else None
+
+
 def summarize_method(curves: MethodCurves, config: EvalConfig) -> dict:
     """Curve (mean and band per step) and the summary numbers of one method."""
     success = curves.success  # (n_seeds, n_evals)
+    b, seed, name = config.bootstrap_samples, config.seed, curves.method
     mean = success.mean(axis=0)  # (n_evals,)
-    boot = bootstrap_seed_means(success, config.bootstrap_samples,
-                                method_rng(config.seed, curves.method))  # (B, n_evals)
-    low, high = percentile_interval(boot)  # (n_evals,) each
-    auc_low, auc_high = percentile_interval(boot.mean(axis=1))
+    low, high, method = stats.interval(success, "mean", b, method_rng(seed, name))
+    final, auc = success[:, -1], success.mean(axis=1)  # (n_seeds,) each
+    auc_low, auc_high, _ = stats.interval(auc, "mean", b, method_rng(seed, name + ":auc"))
+    iqm_low, iqm_high, _ = stats.interval(final, "iqm", b, method_rng(seed, name + ":iqm"))
+    auc_iqm_low, auc_iqm_high, _ = stats.interval(auc, "iqm", b,
+                                                  method_rng(seed, name + ":auc-iqm"))
     curves.stats = {"mean": mean, "ci_low": low, "ci_high": high}
+    episodes = eval_episodes(curves)
     return {
         "final_success": float(mean[-1]),
         "ci_low": float(low[-1]),
         "ci_high": float(high[-1]),
+        "iqm": float(stats.iqm(final)),
+        "iqm_ci_low": float(iqm_low),
+        "iqm_ci_high": float(iqm_high),
         "auc": float(mean.mean()),
         "auc_ci_low": float(auc_low),
         "auc_ci_high": float(auc_high),
+        "auc_iqm": float(stats.iqm(auc)),
+        "auc_iqm_ci_low": float(auc_iqm_low),
+        "auc_iqm_ci_high": float(auc_iqm_high),
+        "interval_method": method,
         "steps_to_threshold": steps_to_threshold(curves.steps, mean, config.threshold),
         "seeds": int(success.shape[0]),
         "final_step": int(curves.steps[-1]),
         "evaluations": int(success.shape[1]),
+        "eval_episodes": episodes,
+        "binomial_se_final": None if episodes is None else stats.binomial_se(final, episodes),
         "runs": [run.id for run in curves.runs],
     }
 
 
-def compare(method: dict, baseline: dict) -> str:
-    """'ahead', 'behind' or 'not distinguishable' by the final-success intervals.
+def improvement(methods: dict[str, MethodCurves], config: EvalConfig) -> dict[str, dict]:
+    """P(dqn-embodied > baseline) on final success, for each baseline."""
+    if METHOD not in methods:
+        return {}
+    ours = methods[METHOD].success[:, -1]
+    return {b: stats.prob_improvement(ours, c.success[:, -1], config.bootstrap_samples,
+                                      method_rng(config.seed, f"{METHOD}>{b}"))
+            for b, c in methods.items() if b != METHOD}
 
-    Ahead or behind only when the two intervals do not overlap (touching counts as overlap);
-    'too few seeds' when either side has one seed (its interval is a single point).
+
+def compare(method: dict, baseline: dict, improvement: dict, min_seeds: int) -> str:
+    """The verdict of dqn-embodied against a baseline.
+
+    'ahead' needs both the probability-of-improvement interval above 0.5 and the
+    final-success intervals apart (ours above); 'behind' the mirror image; otherwise 'not
+    distinguishable' (touching intervals overlap). Below ``min_seeds`` seeds on either
+    side: 'too few seeds'.
     """
-    if method["seeds"] < 2 or baseline["seeds"] < 2:
+    if min(method["seeds"], baseline["seeds"]) < min_seeds:
         return "too few seeds"
-    if method["ci_low"] > baseline["ci_high"]:
+    if improvement["ci_low"] > 0.5 and method["ci_low"] > baseline["ci_high"]:
         return "ahead"
-    if method["ci_high"] < baseline["ci_low"]:
+    if improvement["ci_high"] < 0.5 and method["ci_high"] < baseline["ci_low"]:
         return "behind"
     return "not distinguishable"
 
@@ -256,7 +275,9 @@ def comparisons(summary: dict) -> dict[str, str]:
     methods = summary["methods"]
     if METHOD not in methods:
         return {}
-    return {b: compare(methods[METHOD], s) for b, s in methods.items() if b != METHOD}
+    pi = methods[METHOD]["prob_improvement"]
+    return {b: compare(methods[METHOD], s, pi[b], summary["min_seeds"])
+            for b, s in methods.items() if b != METHOD}
 
 
 # -- markdown ------------------------------------------------------------------------------
@@ -269,15 +290,16 @@ def markdown_table(summary: dict) -> str:
     pct = round(100 * summary.get("confidence", CONFIDENCE))
     threshold = summary.get("threshold")
     rows = [
-        f"| method | seeds | final success | {pct}% CI | AUC | AUC {pct}% CI "
-        f"| steps to {threshold} |",
-        "|---|---:|---:|---|---:|---|---:|",
+        f"| method | seeds | final success | {pct}% CI | IQM | IQM {pct}% CI | AUC "
+        f"| AUC {pct}% CI | steps to {threshold} |",
+        "|---|---:|---:|---|---:|---|---:|---|---:|",
     ]
     for method, s in summary["methods"].items():
         reached = "never" if s["steps_to_threshold"] is None else f"{s['steps_to_threshold']:,}"
         rows.append(
             f"| {method} | {s['seeds']} | {s['final_success']:.3f} "
-            f"| {_interval(s['ci_low'], s['ci_high'])} | {s['auc']:.3f} "
+            f"| {_interval(s['ci_low'], s['ci_high'])} | {s['iqm']:.3f} "
+            f"| {_interval(s['iqm_ci_low'], s['iqm_ci_high'])} | {s['auc']:.3f} "
             f"| {_interval(s['auc_ci_low'], s['auc_ci_high'])} | {reached} |"
         )
     return "\n".join(rows)
@@ -286,7 +308,6 @@ def markdown_table(summary: dict) -> str:
 def comparison_sentences(summary: dict) -> list[str]:
     """One sentence per baseline: is dqn-embodied ahead, behind, or not distinguishable."""
     methods = summary["methods"]
-    pct = round(100 * summary.get("confidence", CONFIDENCE))
     if METHOD not in methods:
         return [f"{METHOD} is not among the runs ({', '.join(methods)}), so it is compared "
                 "with no baseline."]
@@ -295,38 +316,50 @@ def comparison_sentences(summary: dict) -> list[str]:
     ours = methods[METHOD]
     sentences = []
     for baseline, verdict in comparisons(summary).items():
-        theirs = methods[baseline]
+        theirs, pi = methods[baseline], ours["prob_improvement"][baseline]
         numbers = (f"final success {ours['final_success']:.3f} "
                    f"{_interval(ours['ci_low'], ours['ci_high'])} against "
                    f"{theirs['final_success']:.3f} "
-                   f"{_interval(theirs['ci_low'], theirs['ci_high'])}")
-        apart = f"the {pct}% intervals do not overlap"
+                   f"{_interval(theirs['ci_low'], theirs['ci_high'])}, P({METHOD} > "
+                   f"{baseline}) = {pi['value']:.2f} {_interval(pi['ci_low'], pi['ci_high'])}")
+        seeds = min(ours["seeds"], theirs["seeds"])
         text = {
-            "ahead": f"{METHOD} is ahead of {baseline}: {numbers}; {apart}.",
-            "behind": f"{METHOD} is behind {baseline}: {numbers}; {apart}.",
+            "ahead": f"{METHOD} is ahead of {baseline}: {numbers}.",
+            "behind": f"{METHOD} is behind {baseline}: {numbers}.",
             "not distinguishable": f"{METHOD} is not distinguishable from {baseline}: "
-                                   f"{numbers}; the {pct}% intervals overlap.",
-            "too few seeds": f"{METHOD} and {baseline} cannot be compared: {numbers}, but one "
-                             "of them has a single seed, so no interval.",
+                                   f"{numbers}.",
+            "too few seeds": f"{METHOD} against {baseline}: too few seeds for a verdict "
+                             f"({seeds}); {numbers}.",
         }[verdict]
         sentences.append(text)
     return sentences
 
 
 def summary_markdown(summary: dict) -> str:
-    """summary.md: a title, the table, and the comparison sentences."""
+    """summary.md: a title, the table, the verdict rule, and the comparison sentences."""
     pct = round(100 * summary.get("confidence", CONFIDENCE))
+    noise = [f"{m} {s['binomial_se_final']:.3f} ({s['eval_episodes']} episodes)"
+             for m, s in summary["methods"].items() if s.get("binomial_se_final") is not None]
     lines = [
         f"# {summary['task']}",
         "",
         markdown_table(summary),
         "",
-        f"Final success is the mean over seeds at the last evaluation; AUC the mean success over "
-        f"all evaluations; intervals are {pct}% percentile bootstrap intervals over seeds "
-        f"({summary.get('bootstrap_samples')} resamples). Comparisons use the final-success "
-        "intervals.",
+        f"Final success is the mean over seeds at the last evaluation, IQM its interquartile "
+        f"mean (25 % trimmed each side), AUC the mean success over all evaluations. Intervals "
+        f"are {pct}% bootstrap intervals over seeds (scipy.stats.bootstrap, BCa where defined, "
+        f"else percentile; {summary.get('bootstrap_samples')} resamples).",
+        "",
+        f"Verdict rule: with at least {summary['min_seeds']} seeds per method, {METHOD} is "
+        f"*ahead* of a baseline when the {pct}% interval of P({METHOD} > baseline) (the "
+        "Mann-Whitney U over n·m on final success) lies above 0.5 and the final-success "
+        "intervals do not overlap; *behind* in the mirror case; otherwise *not "
+        "distinguishable*. Fewer seeds: no verdict.",
         "",
     ]
+    if noise:
+        lines += ["Mean binomial standard error of one seed's final success rate (the noise "
+                  "inside each curve point): " + ", ".join(noise) + ".", ""]
     final_steps = {s["final_step"] for s in summary["methods"].values()}
     if len(final_steps) > 1:
         ends = ", ".join(f"{m} {s['final_step']:,}" for m, s in summary["methods"].items())
@@ -388,6 +421,34 @@ def plot_curves(path: Path, task: str, methods: dict[str, MethodCurves], thresho
     plt.close(fig)
 
 
+def plot_profiles(path: Path, task: str, methods: dict[str, MethodCurves]) -> None:
+    """profiles.png: the performance profile of final success, the fraction of seeds whose
+    final success is >= tau for tau in [0, 1], one line per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    taus = np.linspace(0.0, 1.0, 201)
+    colours = plt.get_cmap("tab10").colors
+    fig, ax = plt.subplots(figsize=(7, 5), dpi=120, layout="constrained")
+    for method, curves in methods.items():
+        rank = method_sort_key(method)[0]
+        colour = colours[rank % len(colours)] if rank < len(METHOD_ORDER) else None
+        ax.step(taus, stats.performance_profile(curves.success[:, -1], taus), where="post",
+                linewidth=2.2 if method == METHOD else 1.5, color=colour,
+                label=f"{method} ({len(curves.seeds)} seeds)")
+    ax.set_title(f"{task}: performance profile of final success")
+    ax.set_xlabel("final success rate τ")
+    ax.set_ylabel("fraction of seeds with final success ≥ τ")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=9, frameon=False)
+    fig.savefig(path, metadata={"Software": None})
+    plt.close(fig)
+
+
 def read_summary(report: Artifact) -> dict:
     """A report artifact's summary.json."""
     return json.loads((report.path / "summary.json").read_text())
@@ -420,18 +481,22 @@ def evaluate(
     if existing is not None:
         return existing, True
     method_summaries = {m: summarize_method(c, config) for m, c in methods.items()}
+    if METHOD in method_summaries:
+        method_summaries[METHOD]["prob_improvement"] = improvement(methods, config)
     summary = {
         "task": task,
         "threshold": config.threshold,
         "confidence": CONFIDENCE,
         "bootstrap_samples": config.bootstrap_samples,
         "seed": config.seed,
+        "min_seeds": config.min_seeds,
         "methods": method_summaries,
     }
     summary["comparisons"] = comparisons(summary)
     partial = writer.begin()
     rows = write_curves_csv(partial / "curves.csv", methods)
     plot_curves(partial / "curves.png", task, methods, config.threshold)
+    plot_profiles(partial / "profiles.png", task, methods)
     (partial / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     (partial / "summary.md").write_text(summary_markdown(summary))
     writer.metrics = {"task": task, "methods": len(methods)}
@@ -440,5 +505,4 @@ def evaluate(
         writer.metrics[f"{method}.auc"] = s["auc"]
     writer.shapes = {"curves.csv": [rows, len(CURVE_COLUMNS)]}
     writer.dtypes = {"curves.csv": "csv"}
-    writer.extra = {"files": list(FILES)}
     return writer.commit(), False

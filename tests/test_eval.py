@@ -5,13 +5,14 @@ from __future__ import annotations
 import csv
 import json
 import math
-from collections import Counter
 
 import numpy as np
 import pytest
+from scipy import stats as stats_module
 from typer.testing import CliRunner
 
 from esc_cli import report as stage
+from esc_cli import stats
 from esc_cli.artifacts import ArtifactWriter, open_artifact
 from esc_cli.cli import app
 
@@ -57,36 +58,69 @@ def invoke_eval(*args):
     return runner.invoke(app, ["eval", *map(str, args)])
 
 
-# -- the bootstrap on known data ---------------------------------------------------------
+# -- the statistics on known data ----------------------------------------------------------
 def test_equal_seeds_give_a_single_point_interval_at_the_mean():
     success = np.tile([0.0, 0.25, 0.5, 1.0], (7, 1))  # (7 seeds, 4 evals)
-    boot = stage.bootstrap_seed_means(success, 2000, np.random.default_rng(0))
-    low, high = stage.percentile_interval(boot)
-    assert boot.shape == (2000, 4)
+    low, high, _ = stats.interval(success, "mean", 2000, np.random.default_rng(0))
     np.testing.assert_array_equal(low, success[0])
     np.testing.assert_array_equal(high, success[0])
 
 
-def test_bootstrap_resamples_seeds_with_replacement():
-    """Seeds (0, 0, 1): the mean of a resample of 3 is Binomial(3, 1/3) / 3 exactly."""
-    success = np.array([[0.0], [0.0], [1.0]])
-    boot = stage.bootstrap_seed_means(success, 20_000, np.random.default_rng(1))[:, 0]
-    freq = Counter(np.round(boot * 3).astype(int).tolist())
-    exact = {k: math.comb(3, k) * (1 / 3) ** k * (2 / 3) ** (3 - k) for k in range(4)}
-    for k, p in exact.items():
-        assert abs(freq[k] / 20_000 - p) < 0.015, (k, freq[k], p)
-    low, high = stage.percentile_interval(boot)
-    # P(mean = 1) = 1/27 > 2.5%, P(mean = 0) = 8/27: the 95% interval is [0, 1]
-    assert (low, high) == (0.0, 1.0)
+def hand_bca(x: np.ndarray, statistic, samples: int, rng) -> tuple[float, float]:
+    """BCa by the textbook (Efron & Tibshirani 1993, 14.3): bias z0 from the share of
+    resamples below the estimate, acceleration from the jackknife."""
+    from scipy.stats import norm
+
+    theta = statistic(x)
+    boot = np.array([statistic(x[rng.integers(0, len(x), len(x))]) for _ in range(samples)])
+    z0 = norm.ppf((boot < theta).mean())
+    jack = np.array([statistic(np.delete(x, i)) for i in range(len(x))])
+    d = jack.mean() - jack
+    a = (d ** 3).sum() / (6 * ((d ** 2).sum()) ** 1.5)
+    z = norm.ppf([0.025, 0.975])
+    alpha = norm.cdf(z0 + (z0 + z) / (1 - a * (z0 + z)))
+    return tuple(np.quantile(boot, alpha))
 
 
-def test_bootstrap_interval_matches_the_normal_approximation():
+@pytest.mark.parametrize("statistic", ["mean", "iqm"])
+def test_bca_interval_matches_a_hand_computation(statistic):
+    x = np.array([0.0, 0.05, 0.1, 0.1, 0.2, 0.3, 0.35, 0.5, 0.55, 0.7, 0.9, 1.0])
+    fn = {"mean": np.mean, "iqm": lambda v: stats_module.trim_mean(v, 0.25)}[statistic]
+    low, high, method = stats.interval(x, statistic, 20_000, np.random.default_rng(3))
+    ref_low, ref_high = hand_bca(x, fn, 20_000, np.random.default_rng(4))
+    assert method == "BCa"
+    assert low == pytest.approx(ref_low, abs=0.02) and high == pytest.approx(ref_high, abs=0.02)
+
+
+def test_interval_matches_the_normal_approximation():
     """200 seeds, half 0 and half 1: 0.5 +- 1.96 * sqrt(0.25 / 200) = [0.431, 0.569]."""
-    success = np.repeat([[0.0], [1.0]], 100, axis=0)
-    boot = stage.bootstrap_seed_means(success, 2000, np.random.default_rng(2))
-    low, high = stage.percentile_interval(boot)
+    success = np.repeat([0.0, 1.0], 100)
+    low, high, _ = stats.interval(success, "mean", 4000, np.random.default_rng(2))
     half = 1.96 * math.sqrt(0.25 / 200)
-    assert abs(low[0] - (0.5 - half)) < 0.012 and abs(high[0] - (0.5 + half)) < 0.012
+    assert abs(low - (0.5 - half)) < 0.012 and abs(high - (0.5 + half)) < 0.012
+
+
+def test_iqm_by_hand():
+    x = np.array([1.0, 0.0, 0.6, 0.1, 0.5, 0.2, 0.4, 0.3])  # sorted: 0 .1 | .2 .3 .4 .5 | .6 1
+    assert stats.iqm(x) == pytest.approx((0.2 + 0.3 + 0.4 + 0.5) / 4)
+
+
+def test_probability_of_improvement_by_hand():
+    x, y = np.array([0.5, 0.2, 0.2]), np.array([0.2, 0.1])
+    # pairs: .5 beats both (2); each .2 ties .2 (1/2) and beats .1 (1): (2 + 1.5 + 1.5) / 6
+    pi = stats.prob_improvement(x, y, 2000, np.random.default_rng(0))
+    assert pi["value"] == pytest.approx(5 / 6)
+    assert pi["ci_low"] <= pi["value"] <= pi["ci_high"] <= 1.0
+    apart = stats.prob_improvement(np.ones(10), np.zeros(10), 2000, np.random.default_rng(0))
+    assert (apart["value"], apart["ci_low"], apart["ci_high"]) == (1.0, 1.0, 1.0)
+
+
+def test_performance_profile_and_binomial_se_by_hand():
+    final = np.array([0.0, 0.5, 0.5, 1.0])
+    np.testing.assert_array_equal(stats.performance_profile(final, [0.0, 0.5, 0.6, 1.0]),
+                                  [1.0, 0.75, 0.25, 0.25])
+    # sqrt(p (1 - p) / 20): 0, sqrt(.25 / 20) twice, 0 -> mean sqrt(.0125) / 2
+    assert stats.binomial_se(final, 20) == pytest.approx(math.sqrt(0.0125) / 2)
 
 
 def test_summary_numbers_and_comparison_rule():
@@ -105,18 +139,25 @@ def test_summary_numbers_and_comparison_rule():
     curves.success = np.random.default_rng(0).uniform(size=(10, 4))  # no ties: seed matters
     by_seed = [stage.summarize_method(curves, stage.EvalConfig(seed=k)) for k in (0, 0, 1)]
     assert by_seed[0] == by_seed[1] and by_seed[0]["ci_low"] != by_seed[2]["ci_low"]
-    ours = {"seeds": 4, "ci_low": 0.5, "ci_high": 0.7}
-    assert stage.compare(ours, {"seeds": 4, "ci_low": 0.1, "ci_high": 0.49}) == "ahead"
-    assert stage.compare(ours, {"seeds": 4, "ci_low": 0.71, "ci_high": 0.9}) == "behind"
-    assert stage.compare(ours, {"seeds": 4, "ci_low": 0.1, "ci_high": 0.5}) == (
-        "not distinguishable")  # touching intervals overlap
-    assert stage.compare(ours, {"seeds": 1, "ci_low": 0.1, "ci_high": 0.1}) == "too few seeds"
+    ours = {"seeds": 10, "ci_low": 0.5, "ci_high": 0.7}
+    above, below, even = ({"ci_low": 0.6, "ci_high": 0.9}, {"ci_low": 0.1, "ci_high": 0.4},
+                          {"ci_low": 0.3, "ci_high": 0.7})
+    lower, higher = {"seeds": 10, "ci_low": 0.1, "ci_high": 0.49}, {"seeds": 10, "ci_low": 0.71,
+                                                                  "ci_high": 0.9}
+    assert stage.compare(ours, lower, above, 10) == "ahead"
+    assert stage.compare(ours, lower, even, 10) == "not distinguishable"  # needs both
+    assert stage.compare(ours, higher, below, 10) == "behind"
+    assert stage.compare(ours, higher, even, 10) == "not distinguishable"
+    touching = {"seeds": 10, "ci_low": 0.1, "ci_high": 0.5}
+    assert stage.compare(ours, touching, above, 10) == "not distinguishable"  # overlap
+    assert stage.compare(ours, lower, above, 11) == "too few seeds"
 
 
 # -- the report --------------------------------------------------------------------------
 def test_report_files_hold_the_known_numbers(tmp_path, runs):
     out = tmp_path / "report"
-    result = invoke_eval("--runs", *(r.path for r in runs.values()), "--out", out)
+    result = invoke_eval("--runs", *(r.path for r in runs.values()), "--min-seeds", "2",
+                         "--out", out)
     assert result.exit_code == 0, result.output
     report = open_artifact(out, kind="report")
     assert sorted(report.inputs) == sorted(f"run:{m}" for m in runs)
@@ -128,9 +169,15 @@ def test_report_files_hold_the_known_numbers(tmp_path, runs):
     ours = methods["dqn-embodied"]
     assert (ours["final_success"], ours["ci_low"], ours["ci_high"]) == (0.75, 0.75, 0.75)
     assert ours["auc"] == 0.5625 and ours["steps_to_threshold"] == 20_000 and ours["seeds"] == 4
+    assert (ours["iqm"], ours["iqm_ci_low"], ours["iqm_ci_high"]) == (0.75, 0.75, 0.75)
     er = methods["er"]
-    assert er["final_success"] == 0.75 and er["auc"] == 0.375
-    assert er["ci_low"] == 0.5 and er["ci_high"] == 1.0 and er["steps_to_threshold"] == 30_000
+    assert er["final_success"] == 0.75 and er["auc"] == 0.375 and er["iqm"] == 0.75
+    assert 0.5 <= er["ci_low"] <= 0.625 and 0.875 <= er["ci_high"] <= 1.0
+    assert er["steps_to_threshold"] == 30_000
+    pi = ours["prob_improvement"]
+    assert (pi["dqn"]["value"], pi["dqn-vae"]["value"], pi["er"]["value"]) == (1.0, 0.0, 0.5)
+    assert pi["er"]["ci_low"] < 0.5 < pi["er"]["ci_high"]
+    assert summary["min_seeds"] == 2
     assert methods["dqn"]["steps_to_threshold"] is None
     assert methods["dqn-vae"]["steps_to_threshold"] == 10_000
     assert summary["comparisons"] == {"dqn": "ahead", "er": "not distinguishable",
@@ -138,11 +185,17 @@ def test_report_files_hold_the_known_numbers(tmp_path, runs):
 
     md = (out / "summary.md").read_text()
     assert md == stage.summary_markdown(summary)
-    assert "| dqn-embodied | 4 | 0.750 | [0.750, 0.750] | 0.562 |" in md
+    assert "| dqn-embodied | 4 | 0.750 | [0.750, 0.750] | 0.750 | [0.750, 0.750] | 0.562 |" in md
+    assert "Verdict rule: with at least 2 seeds per method" in md
     assert "dqn-embodied is ahead of dqn:" in md
     assert "dqn-embodied is not distinguishable from er:" in md
     assert "dqn-embodied is behind dqn-vae:" in md
-    assert "dqn-embodied and dqn-no-text cannot be compared" in md
+    assert "dqn-embodied against dqn-no-text: too few seeds for a verdict (1)" in md
+    assert (out / "profiles.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    default = invoke_eval(*(r.path for r in runs.values()), "--out", tmp_path / "default")
+    assert default.exit_code == 0, default.output
+    verdicts = json.loads((tmp_path / "default" / "summary.json").read_text())["comparisons"]
+    assert set(verdicts.values()) == {"too few seeds"}  # 4 seeds or fewer: below 10
 
     with (out / "curves.csv").open() as file:
         rows = list(csv.DictReader(file))
@@ -155,7 +208,8 @@ def test_report_files_hold_the_known_numbers(tmp_path, runs):
     assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     # the same runs in another order: the same id, and skipped
-    again = invoke_eval(*(r.path for r in reversed(runs.values())), "--out", out, "--json")
+    again = invoke_eval(*(r.path for r in reversed(runs.values())), "--min-seeds", "2",
+                        "--out", out, "--json")
     assert again.exit_code == 0, again.output
     assert json.loads(again.stdout)["id"] == report.id
 
@@ -167,7 +221,8 @@ def test_threshold_never_reached_is_null_and_options_change_the_id(tmp_path, run
                          "--out", out, "--json")
     assert result.exit_code == 0, result.output
     manifest = json.loads(result.stdout)
-    assert manifest["config"] == {"threshold": 0.9, "bootstrap_samples": 500, "seed": 3}
+    assert manifest["config"] == {"threshold": 0.9, "bootstrap_samples": 500, "seed": 3,
+                                  "min_seeds": 10}
     methods = json.loads((out / "summary.json").read_text())["methods"]
     assert methods["dqn-embodied"]["steps_to_threshold"] is None
     assert methods["dqn-vae"]["steps_to_threshold"] == 10_000
@@ -320,6 +375,7 @@ def test_curves_changed_after_the_run_are_refused(tmp_path, runs, damage, messag
         (["--threshold", "1.5"], "--threshold 1.5"),
         (["--bootstrap-samples", "0"], "--bootstrap-samples 0"),
         (["--seed", "-1"], "--seed -1"),
+        (["--min-seeds", "0"], "--min-seeds 0"),
     ],
 )
 def test_bad_options_are_refused(tmp_path, runs, args, message):
