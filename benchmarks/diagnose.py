@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from esc_cli import diagnose as dg
 from esc_cli.artifacts import open_artifact
