@@ -36,6 +36,14 @@ Holdout = Annotated[float, typer.Option(help="Held-out fraction of each domain."
 CheckpointEvery = Annotated[int, typer.Option(help="Steps between checkpoints.")]
 Resume = Annotated[bool, typer.Option(help="Continue an interrupted run.")]
 Threads = Annotated[int, typer.Option(help="Torch CPU threads (0: torch's default).")]
+# the task options finetune and diagnose share
+Task = Annotated[str, typer.Option(
+    help="goal, pickup-grey-box, put-near, or a registered MiniGrid/BabyAI id.")]
+RoomSize = Annotated[int | None, typer.Option(
+    help="Grid size with walls, for goal / pickup-grey-box / put-near (default 8/6/6).")]
+Boxes = Annotated[int | None, typer.Option(help="put-near: coloured boxes (default 1).")]
+MaxEpisodeSteps = Annotated[int | None, typer.Option(
+    help="Built-in tasks: steps per episode (default 100).")]
 VerifyInputs = Annotated[bool, typer.Option(
     "--verify-inputs",
     help="First re-hash every input artifact and its lineage (as esc verify --inputs).")]
@@ -54,6 +62,26 @@ def user_errors(fn):
             raise typer.Exit(2) from None
 
     return wrapper
+
+
+def verifies(*names: str):
+    """``--verify-inputs``: before the command runs, re-hash the artifacts its parameters
+    ``names`` point at (a path, a list of paths, or None) and their lineage."""
+
+    def decorate(fn):
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            if kwargs.get("verify_inputs_"):
+                paths = []
+                for name in names:
+                    value = kwargs.get(name)
+                    paths += value if isinstance(value, list) else [value] if value else []
+                verify_inputs(paths)
+            return fn(*args, **kwargs)
+
+        return wrapper
+
+    return decorate
 
 
 @app.command()
@@ -123,6 +151,7 @@ def collect(
 
 @app.command("train-vae")
 @user_errors
+@verifies("dataset")
 def train_vae(
     dataset: DatasetIn,
     latent_dim: Annotated[int, typer.Option(help="Size d of the latent phi.")] = 32,
@@ -145,9 +174,6 @@ def train_vae(
     """Train the VAE that maps a view x to features phi (Sec. 3.1)."""
     from esc_cli import vae as stage
 
-    if verify_inputs_:
-        verify_inputs([dataset])
-
     config = stage.VAEConfig(latent_dim=latent_dim, hidden=hidden, steps=steps,
                              batch_size=batch_size, lr=lr, beta=beta, seed=seed,
                              holdout=holdout)
@@ -160,6 +186,7 @@ def train_vae(
 
 @app.command("train-sf")
 @user_errors
+@verifies("dataset", "vae")
 def train_sf(
     dataset: DatasetIn,
     vae: Annotated[Path, typer.Option(help="A vae artifact (esc train-vae): phi.")],
@@ -192,9 +219,6 @@ def train_sf(
     """Train domain-invariant successor features psi(x, a) (Sec. 3.2, App. A)."""
     from esc_cli import sf as stage
 
-    if verify_inputs_:
-        verify_inputs([dataset, vae])
-
     config = stage.SFConfig(gamma=gamma, cumulant=cumulant, lambda_u=lambda_u,
                             lambda_l=lambda_l, steps=steps,
                             batch_size=batch_size, lr=lr, head_lr=head_lr, tau=tau,
@@ -209,6 +233,7 @@ def train_sf(
 
 @app.command("build-set")
 @user_errors
+@verifies("dataset", "sf")
 def build_set(
     dataset: Annotated[Path, typer.Option(help="A dataset artifact (esc collect).")],
     sf: Annotated[Path, typer.Option(help="An sf artifact trained on that dataset.")],
@@ -231,9 +256,6 @@ def build_set(
     """Cluster successor features into the embodied set of prototypes (Algorithm 1)."""
     from esc_cli import embodied_set as stage
 
-    if verify_inputs_:
-        verify_inputs([dataset, sf])
-
     config = stage.BuildSetConfig(k=k, fit_samples=fit_samples, seed=seed, max_iter=max_iter,
                                   tol=tol, init=init)
     artifact, skipped = stage.build_set(config, dataset, sf, out=out, device=device,
@@ -243,9 +265,9 @@ def build_set(
 
 @app.command()
 @user_errors
+@verifies("set_")
 def finetune(
-    task: Annotated[str, typer.Option(
-        help="goal, pickup-grey-box, put-near, or a registered MiniGrid/BabyAI id.")],
+    task: Task,
     method: Annotated[str, typer.Option(
         help="dqn-embodied, dqn, er, dqn-vae or dqn-no-text.")],
     set_: Annotated[Path | None, typer.Option(
@@ -257,13 +279,9 @@ def finetune(
         10_000),
     eval_episodes: Annotated[int, typer.Option(help="Episodes per evaluation and seed.")] = 50,
     seed: Annotated[int, typer.Option(help="First seed: runs use seed ... seed+seeds-1.")] = 0,
-    room_size: Annotated[int | None, typer.Option(
-        help="Grid size with walls, for goal / pickup-grey-box / put-near (default 8/6/6).")]
-    = None,
-    boxes: Annotated[int | None, typer.Option(help="put-near: coloured boxes (default 1).")]
-    = None,
-    max_episode_steps: Annotated[int | None, typer.Option(
-        help="Built-in tasks: steps per episode (default 100).")] = None,
+    room_size: RoomSize = None,
+    boxes: Boxes = None,
+    max_episode_steps: MaxEpisodeSteps = None,
     hp: Annotated[list[str] | None, typer.Option(
         help="Override a hyperparameter, NAME=VALUE (repeatable; see the README).")] = None,
     threads: Annotated[int, typer.Option(help="Torch threads (small nets: 1 is fastest).")] = 1,
@@ -276,9 +294,6 @@ def finetune(
 ) -> None:
     """Train downstream agents: dqn-embodied (Algorithm 2) and the baselines."""
     from esc_cli import finetune as stage
-
-    if verify_inputs_:
-        verify_inputs([set_] if set_ else [])
 
     overrides = {}
     for item in hp or []:
@@ -304,18 +319,14 @@ def finetune(
 
 @app.command()
 @user_errors
+@verifies("set_")
 def diagnose(
     set_: Annotated[Path, typer.Option("--set", help="A set artifact (esc build-set); its sf "
                                        "and vae are found through its lineage.")],
-    task: Annotated[str, typer.Option(
-        help="goal, pickup-grey-box, put-near, or a registered MiniGrid/BabyAI id.")],
-    room_size: Annotated[int | None, typer.Option(
-        help="Grid size with walls, for goal / pickup-grey-box / put-near (default 8/6/6).")]
-    = None,
-    boxes: Annotated[int | None, typer.Option(help="put-near: coloured boxes (default 1).")]
-    = None,
-    max_episode_steps: Annotated[int | None, typer.Option(
-        help="Built-in tasks: steps per episode (default 100).")] = None,
+    task: Task,
+    room_size: RoomSize = None,
+    boxes: Boxes = None,
+    max_episode_steps: MaxEpisodeSteps = None,
     episodes: Annotated[int, typer.Option(
         help="Fresh greedy episodes per offline policy.")] = 400,
     replay_episodes: Annotated[int, typer.Option(
@@ -330,9 +341,6 @@ def diagnose(
 ) -> None:
     """Can this set carry value for this task? Coverage, value alignment, offline Algorithm 2."""
     from esc_cli import diagnose as stage
-
-    if verify_inputs_:
-        verify_inputs([set_])
 
     config = stage.DiagnoseConfig(task=task, episodes=episodes, replay_episodes=replay_episodes,
                                   seed=seed, room_size=room_size, boxes=boxes,
@@ -349,6 +357,7 @@ def diagnose(
 
 @app.command("eval")
 @user_errors
+@verifies("runs")
 def eval_(
     runs: Annotated[
         list[Path] | None,
@@ -375,9 +384,6 @@ def eval_(
 ) -> None:
     """Compare runs of one task: curves with bootstrap bands and a summary table."""
     from esc_cli import report as stage
-
-    if verify_inputs_:
-        verify_inputs(list(runs or []))
 
     config = stage.EvalConfig(
         threshold=threshold, bootstrap_samples=bootstrap_samples, seed=seed,
