@@ -10,9 +10,10 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 
 from esc_cli.artifacts import EscError, abandon_open_writers, open_artifact, verify_inputs
-from esc_cli.console import console, report, summary_table, verify_table
+from esc_cli.console import console, pairs_table, report, summary_table, verify_table
 
 app = typer.Typer(
     help="esc: pre-train an embodied set on MiniGrid and reuse it to learn new tasks.",
@@ -49,6 +50,13 @@ VerifyInputs = Annotated[bool, typer.Option(
     help="First re-hash every input artifact and its lineage (as esc verify --inputs).")]
 
 
+MinariPath = Annotated[Path | None, typer.Option(
+    help="Minari's datasets directory (default: $MINARI_DATASETS_PATH, else ~/.minari/datasets).")]
+Tensorboard = Annotated[bool, typer.Option(
+    "--tensorboard/--no-tensorboard",
+    help="Write TensorBoard event files into the artifact's tensorboard/ directory.")]
+
+
 def user_errors(fn):
     """Turn an EscError into one red line on stderr and exit code 2, no traceback."""
 
@@ -58,7 +66,9 @@ def user_errors(fn):
             return fn(*args, **kwargs)
         except EscError as err:
             abandon_open_writers()  # a stage stopped by bad input leaves nothing behind
-            console.print(f"[red]error:[/red] {err}", highlight=False, soft_wrap=True)
+            # escaped: a message may name brackets, e.g. pip install -e '.[minari]'
+            console.print(f"[red]error:[/red] {escape(str(err))}", highlight=False,
+                          soft_wrap=True)
             raise typer.Exit(2) from None
 
     return wrapper
@@ -82,6 +92,14 @@ def verifies(*names: str):
         return wrapper
 
     return decorate
+
+
+export_app = typer.Typer(help="Write esc artifacts in other tools' formats.",
+                         no_args_is_help=True)
+import_app = typer.Typer(help="Turn other tools' datasets into esc artifacts.",
+                         no_args_is_help=True)
+app.add_typer(export_app, name="export")
+app.add_typer(import_app, name="import")
 
 
 @app.command()
@@ -395,6 +413,58 @@ def eval_(
         summary = stage.read_summary(artifact)
         console.print(stage.summary_markdown(summary), markup=False, highlight=False,
                       soft_wrap=True)
+
+
+@export_app.command("minari")
+@user_errors
+def export_minari(
+    dataset: Annotated[Path, typer.Argument(help="A dataset artifact (esc collect or import).")],
+    dataset_id: Annotated[str, typer.Option(
+        help="The Minari id to write, namespace/name-vN, e.g. esc/minigrid-random-v0.")],
+    minari_path: MinariPath = None,
+    force: Annotated[bool, typer.Option(
+        help="Replace a Minari dataset that already has this id.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Write a dataset as a Minari dataset: one episode per esc episode, rewards 0."""
+    from esc_cli import minari_io
+
+    result = minari_io.export_minari(dataset, dataset_id, minari_path=minari_path, force=force,
+                                     quiet=as_json)
+    if as_json:
+        sys.stdout.write(json.dumps(result.as_json(), indent=2) + "\n")
+        return
+    console.print(pairs_table(f"minari {result.dataset_id}", {
+        "path": str(result.path), "episodes": result.episodes, "steps": result.steps,
+        "bytes": f"{result.bytes:,}", "esc dataset": result.esc_dataset_id[:12],
+        "load with": f"minari.load_dataset({result.dataset_id!r})"}))
+
+
+@import_app.command("minari")
+@user_errors
+def import_minari(
+    dataset_id: Annotated[str, typer.Argument(help="A Minari id present locally, e.g. "
+                                              "esc/minigrid-random-v0.")],
+    minari_path: MinariPath = None,
+    domain_labels: Annotated[str, typer.Option(
+        help="auto (an esc export's own domains, else one), esc (those, or refuse), one "
+             "(every sample in domain 0), or episode (each episode its own domain; needs "
+             "equal episode lengths).")]
+    = "auto",
+    drop_done: Annotated[bool, typer.Option(
+        help="Leave out the episodes that take MiniGrid's done (action 6) instead of "
+             "refusing the dataset.")] = False,
+    out: Out = None,
+    force: Force = False,
+    as_json: Json = False,
+) -> None:
+    """Turn a local Minari dataset of MiniGrid views into a dataset artifact."""
+    from esc_cli import minari_io
+
+    artifact, skipped = minari_io.import_minari(
+        dataset_id, out=out, minari_path=minari_path, domain_labels=domain_labels,
+        drop_done=drop_done, force=force, quiet=as_json)
+    report(artifact, as_json, skipped)
 
 
 @app.command()

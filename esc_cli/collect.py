@@ -106,9 +106,10 @@ def _worker(specs: list[dict], config: CollectConfig, tasks, results) -> None:
         results.put((d, None, None))
 
 
-def _create_store(path: Path, config: CollectConfig, specs: list[dict]) -> zarr.Group:
+def create_store(path: Path, n: int, attrs: dict) -> zarr.Group:
+    """A new ``data.zarr`` of ``n`` rows of every array in :data:`ARRAYS` (the layout every
+    dataset artifact has, collected or imported), with ``attrs`` on the group."""
     group = zarr.open_group(str(path), mode="w", zarr_format=3)
-    n = config.samples
     for name, (shape, dtype) in ARRAYS.items():
         group.create_array(
             name,
@@ -120,11 +121,14 @@ def _create_store(path: Path, config: CollectConfig, specs: list[dict]) -> zarr.
                          Crc32cCodec()],
             fill_value=0,
         )
-    group.attrs.update(
-        {"samples_per_domain": config.samples_per_domain, "n_domains": config.domains,
-         "episode_length": config.episode_length, "domains": specs}
-    )
+    group.attrs.update(attrs)
     return group
+
+
+def _create_store(path: Path, config: CollectConfig, specs: list[dict]) -> zarr.Group:
+    return create_store(path, config.samples, {
+        "samples_per_domain": config.samples_per_domain, "n_domains": config.domains,
+        "episode_length": config.episode_length, "domains": specs})
 
 
 def _read_done(partial: Path) -> set[int]:

@@ -65,6 +65,16 @@ def summary_table(artifact: Artifact, title: str | None = None) -> Table:
     return table
 
 
+def pairs_table(title: str, rows: dict) -> Table:
+    """A two-column table of ``name: value`` rows."""
+    table = Table(title=title, show_header=False)
+    table.add_column(style="bold")
+    table.add_column()
+    for key, value in rows.items():
+        table.add_row(key, _fmt(value))
+    return table
+
+
 def report(artifact: Artifact, as_json: bool, skipped: bool = False) -> None:
     """End of a stage: the manifest as JSON on stdout, or a summary table."""
     if as_json:
