@@ -184,6 +184,7 @@ def train_vae(
     checkpoint_every: CheckpointEvery = 500,
     resume: Resume = False,
     threads: Threads = 0,
+    tensorboard: Tensorboard = True,
     verify_inputs_: VerifyInputs = False,
     out: Out = None,
     force: Force = False,
@@ -197,7 +198,7 @@ def train_vae(
                              holdout=holdout)
     artifact, skipped = stage.train_vae(
         config, dataset, out=out, device=device, checkpoint_every=checkpoint_every,
-        resume=resume, force=force, quiet=as_json, threads=threads,
+        resume=resume, force=force, quiet=as_json, threads=threads, tensorboard=tensorboard,
     )
     report(artifact, as_json, skipped)
 
@@ -229,6 +230,7 @@ def train_sf(
     checkpoint_every: CheckpointEvery = 500,
     resume: Resume = False,
     threads: Threads = 0,
+    tensorboard: Tensorboard = True,
     verify_inputs_: VerifyInputs = False,
     out: Out = None,
     force: Force = False,
@@ -244,7 +246,7 @@ def train_sf(
                             holdout=holdout, seed=seed)
     artifact, skipped = stage.train_sf(
         config, dataset, vae, out=out, device=device, checkpoint_every=checkpoint_every,
-        resume=resume, force=force, quiet=as_json, threads=threads,
+        resume=resume, force=force, quiet=as_json, threads=threads, tensorboard=tensorboard,
     )
     report(artifact, as_json, skipped)
 
@@ -305,6 +307,7 @@ def finetune(
     threads: Annotated[int, typer.Option(help="Torch threads (small nets: 1 is fastest).")] = 1,
     resume: Annotated[bool, typer.Option(
         help="Continue an interrupted run from its last evaluation's checkpoint.")] = False,
+    tensorboard: Tensorboard = True,
     verify_inputs_: VerifyInputs = False,
     out: Out = None,
     force: Force = False,
@@ -326,7 +329,8 @@ def finetune(
     )
     try:
         artifact, skipped = stage.finetune(config, set_, out=out, force=force, quiet=as_json,
-                                           threads=threads, resume=resume)
+                                           threads=threads, resume=resume,
+                                           tensorboard=tensorboard)
     except KeyboardInterrupt:
         console.print("[yellow]interrupted:[/yellow] nothing was written as complete; the same "
                       "command with --resume goes on from the last evaluation's checkpoint",
@@ -478,12 +482,13 @@ def pipeline(
     workers: Annotated[int, typer.Option(help="Processes for collect, and finetune methods "
                                          "trained at once (0: all cores).")] = 0,
     device: Device = "cpu",
+    tensorboard: Tensorboard = True,
 ) -> None:
     """Run the whole chain, collect to eval, reusing finished stages."""
     from esc_cli import pipeline as stage
 
     stage.pipeline(scale, task=task, out=out, workers=workers or os.cpu_count() or 1,
-                   device=device)
+                   device=device, tensorboard=tensorboard)
 
 
 def main() -> None:

@@ -37,6 +37,7 @@ from esc_cli.domains import N_ACTIONS, VIEW
 from esc_cli.networks import torch_threads
 from esc_cli.tables import PretrainData, Replay, ViewTable, sf_projector
 from esc_cli.tasks import TaskEnv, TaskSpec, resolve_task
+from esc_cli.tblog import ScalarLog
 from esc_cli.text import TEXT_DIM, TextTable
 from esc_cli.vae import save_checkpoint
 
@@ -44,6 +45,7 @@ METHODS = ("dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text")
 NEEDS_SET = ("dqn-embodied", "er", "dqn-vae")
 CURVE_COLUMNS = ("seed", "step", "success_rate", "mean_return")
 CHECKPOINT = "checkpoint.pt"
+LOG_EVERY = 250  # env steps (per seed) between TensorBoard points of the training curves
 
 
 # -- hyperparameters: one dataclass per method ----------------------------------------------
@@ -247,6 +249,9 @@ class Runner:
         self.step = 0  # env steps done (per seed)
         self.rows: list[tuple] = []  # curve rows so far: (seed, step, success, mean return)
         self.losses: dict[str, float] = {}
+        self.episode_return = np.zeros(n)  # (N,) return of each seed's training episode so far
+        self.ended_returns: list[float] = []  # returns of the episodes ended since last taken
+        self.eval_seconds = 0.0  # spent evaluating, all told
 
     def checkpoint(self) -> dict:
         """Everything the run's future depends on, so :meth:`restore` continues it exactly
@@ -256,7 +261,8 @@ class Runner:
                 "views": self.views.state(),
                 "texts": None if self.texts is None else self.texts.state(),
                 "sample_rngs": [r.bit_generator.state for r in self.sample_rngs],
-                "envs": [env.snapshot() for env in self.envs]}
+                "envs": [env.snapshot() for env in self.envs],
+                "episode_return": self.episode_return.copy()}
 
     def restore(self, saved: dict) -> None:
         self.step, self.rows, self.losses = saved["step"], saved["rows"], saved["losses"]
@@ -269,6 +275,7 @@ class Runner:
             rng.bit_generator.state = state
         current = [env.restore(snap) for env, snap in zip(self.envs, saved["envs"],
                                                              strict=True)]
+        self.episode_return = saved.get("episode_return", np.zeros(len(self.envs))).copy()
         self.obs = np.stack([view for view, _ in current])
         self.text = [text for _, text in current]
 
@@ -279,8 +286,7 @@ class Runner:
     def act(self, t: int) -> np.ndarray:
         """epsilon-greedy actions (N,) at global step t, one forward for all seeds."""
         h = self.hyper
-        eps = linear_schedule(h.start_e, h.end_e, max(1, int(h.exploration_fraction *
-                                                              self.config.steps)), t)
+        eps = epsilon(h, self.config.steps, t)
         self.obs_ids, self.text_ids = self.views.ids(self.obs), self._text_ids(self.text)  # (N,)
         obs_ids = torch.from_numpy(self.obs_ids)[:, None]  # (N, 1)
         text_ids = torch.from_numpy(self.text_ids)[:, None]
@@ -300,8 +306,11 @@ class Runner:
         for i, env in enumerate(self.envs):
             view, text, reward, term, trunc, _ = env.step(int(actions[i]))
             next_obs[i], next_text[i], rewards[i], terminated[i] = view, text, reward, term
+            self.episode_return[i] += reward
             if term or trunc:
                 view, text = env.reset()
+                self.ended_returns.append(float(self.episode_return[i]))
+                self.episode_return[i] = 0.0
             obs_after[i], text_after[i] = view, text
         self.replay.add(obs=self.obs_ids, next_obs=self.views.ids(next_obs), action=actions,
                         reward=rewards, terminated=terminated, text=self.text_ids,
@@ -390,11 +399,18 @@ def run_config(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper) -> dict:
     }
 
 
+def epsilon(hyper: DQNHyper, steps: int, t: int) -> float:
+    """The exploration rate at global step ``t`` of a run of ``steps``."""
+    return linear_schedule(hyper.start_e, hyper.end_e,
+                           max(1, int(hyper.exploration_fraction * steps)), t)
+
+
 def train(runner: Runner, on_eval=None, on_step=None, on_checkpoint=None
           ) -> tuple[list[tuple], dict]:
     """The CleanRL-style loop over all seeds at once, from ``runner.step`` on; returns the
-    curve rows and metrics. ``on_checkpoint()`` is called after each evaluation but the
-    last (the moment a checkpoint is worth taking)."""
+    curve rows and metrics. ``on_eval(step, success, returns)`` hears each evaluation
+    ((N,) arrays), ``on_step(step, losses)`` every step; ``on_checkpoint()`` is called after
+    each evaluation but the last (the moment a checkpoint is worth taking)."""
     config, hyper, agent = runner.config, runner.hyper, runner.agent
     evals = set(eval_steps(config.steps, config.eval_every))
     resumed_from = runner.step
@@ -412,10 +428,11 @@ def train(runner: Runner, on_eval=None, on_step=None, on_checkpoint=None
             e0 = time.perf_counter()
             success, returns = runner.evaluate(len(runner.rows) // len(runner.seeds))
             eval_seconds += time.perf_counter() - e0
+            runner.eval_seconds += time.perf_counter() - e0
             runner.rows += [(s, runner.step, float(sr), float(mr))
                             for s, sr, mr in zip(runner.seeds, success, returns, strict=True)]
             if on_eval is not None:
-                on_eval(runner.step, success)
+                on_eval(runner.step, success, returns)
             if on_checkpoint is not None and runner.step < config.steps:
                 on_checkpoint()
         if on_step is not None:
@@ -448,7 +465,7 @@ def write_curves(path: Path, rows: list[tuple]) -> None:
 
 def finetune(config: FinetuneConfig, set_path: Path | None = None, out: Path | None = None,
              force: bool = False, quiet: bool = False, threads: int = 1, resume: bool = False,
-             on_progress=None) -> tuple[Artifact, bool]:
+             on_progress=None, tensorboard: bool = True) -> tuple[Artifact, bool]:
     """Run the stage; returns the run artifact and whether it already existed (skipped).
 
     A checkpoint (:meth:`Runner.checkpoint`) is written into the partial directory after
@@ -461,6 +478,8 @@ def finetune(config: FinetuneConfig, set_path: Path | None = None, out: Path | N
     ``threads``: torch intra-op threads while training. One by default: the networks are
     small, so a second thread buys little and, on a busy machine, its spin-waits can slow
     a run down many times over.
+
+    ``tensorboard``: write TensorBoard event files into the run (not part of its id).
     """
     config.validate()
     if threads < 1:
@@ -469,16 +488,54 @@ def finetune(config: FinetuneConfig, set_path: Path | None = None, out: Path | N
     hyper = make_hyper(config.method, config.hyper)
     pretrained = open_pretrained(config.method, set_path)
     writer = ArtifactWriter("run", run_config(config, spec, hyper), inputs=pretrained.inputs,
-                            out=out, force=force, runtime={"device": "cpu", "threads": threads})
+                            out=out, force=force, runtime={"device": "cpu", "threads": threads,
+                                                           "tensorboard": tensorboard})
     if (existing := writer.existing()) is not None:
         return existing, True
     with torch_threads(threads):
-        return _run(config, spec, hyper, pretrained, writer, quiet, resume, on_progress)
+        return _run(config, spec, hyper, pretrained, writer, quiet, resume, on_progress,
+                    tensorboard)
+
+
+class RunLog:
+    """finetune's TensorBoard scalars: every LOG_EVERY steps the losses, epsilon, env steps/s
+    (all seeds, evaluations left out) and the mean return of the training episodes that ended
+    since; at each evaluation the greedy success rate of every seed and their mean, and the
+    mean evaluation return."""
+
+    def __init__(self, runner: Runner, log: ScalarLog):
+        self.runner, self.log = runner, log
+        self.last = (runner.step, time.perf_counter(), runner.eval_seconds)
+
+    def on_eval(self, step: int, success: np.ndarray, returns: np.ndarray) -> None:
+        values = {f"eval/success_rate/seed_{s}": v
+                  for s, v in zip(self.runner.seeds, success, strict=True)}
+        values["eval/success_rate_mean"] = float(np.mean(success))
+        values["eval/mean_return"] = float(np.mean(returns))
+        self.log.scalars(step, values)
+
+    def on_step(self, step: int, losses: dict) -> None:
+        if step % LOG_EVERY and step != self.runner.config.steps:
+            return
+        runner = self.runner
+        last_step, last_time, last_eval = self.last
+        now = time.perf_counter()
+        seconds = now - last_time - (runner.eval_seconds - last_eval)
+        ended, runner.ended_returns = runner.ended_returns, []
+        self.log.scalars(step, {
+            **{f"loss/{k}": v for k, v in losses.items()},
+            "train/epsilon": epsilon(runner.hyper, runner.config.steps, step - 1),
+            "train/env_steps_per_s": ((step - last_step) * len(runner.seeds) / seconds
+                                      if seconds > 0 else None),
+            "train/episodic_return": float(np.mean(ended)) if ended else None,
+            "train/episodes_ended": len(ended),
+        })
+        self.last = (step, now, runner.eval_seconds)
 
 
 def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pretrained,
-         writer: ArtifactWriter, quiet: bool, resume: bool, on_progress=None
-         ) -> tuple[Artifact, bool]:
+         writer: ArtifactWriter, quiet: bool, resume: bool, on_progress=None,
+         tensorboard: bool = True) -> tuple[Artifact, bool]:
     runner = Runner(config, spec, hyper, pretrained)
     can_resume = resume and writer.resumable() and not writer.force
     partial = writer.begin()
@@ -487,18 +544,22 @@ def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pr
         runner.restore(torch.load(checkpoint, weights_only=False))
     else:
         checkpoint.unlink(missing_ok=True)  # a stale one must not be resumed later
+    log = ScalarLog(partial, tensorboard, resume_step=runner.step)
+    run_log = RunLog(runner, log)
     try:
-        with progress(quiet) as bar:
+        with log, progress(quiet) as bar:
             resumed = f", resumed at step {runner.step}" if runner.step else ""
             task = bar.add_task(f"finetune {config.method}", total=config.steps,
                                 completed=runner.step, status=f"{config.seeds} seeds{resumed}")
             latest = {"success": float(np.mean([r[2] for r in runner.rows[-config.seeds:]]))
                       if runner.rows else None}
 
-            def on_eval(step, success):
+            def on_eval(step, success, returns):
                 latest["success"] = float(np.mean(success))
+                run_log.on_eval(step, success, returns)
 
             def on_step(step, losses):
+                run_log.on_step(step, losses)
                 if step % 200 == 0 or step == config.steps:
                     sr = latest["success"]
                     text = f"success {sr:.2f}" if sr is not None else "success -"

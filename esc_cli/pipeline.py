@@ -102,14 +102,15 @@ def _stage(name: str, run) -> Artifact:
 
 
 def _finetune_job(config: FinetuneConfig, set_path: Path, out: Path,
-                  updates) -> tuple[Artifact, bool]:
+                  updates, tensorboard: bool = True) -> tuple[Artifact, bool]:
     """One method in a worker process; its progress goes to the ``updates`` queue."""
     return finetune(config, set_path=set_path, out=out, quiet=True, threads=1, resume=True,
-                    on_progress=lambda step, text: updates.put((config.method, step, text)))
+                    on_progress=lambda step, text: updates.put((config.method, step, text)),
+                    tensorboard=tensorboard)
 
 
 def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path, workers: int,
-                  quiet: bool) -> list[Artifact]:
+                  quiet: bool, tensorboard: bool = True) -> list[Artifact]:
     """The finetune runs, one after another, or ``workers`` methods at a time.
 
     In parallel each method trains in its own process with one torch thread (the runs are
@@ -118,8 +119,8 @@ def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path,
     """
     if workers <= 1:
         return [_stage(f"finetune {c.method}", lambda c=c: finetune(
-            c, set_path=set_path, out=runs_dir / c.method, quiet=quiet, resume=True))
-            for c in configs]
+            c, set_path=set_path, out=runs_dir / c.method, quiet=quiet, resume=True,
+            tensorboard=tensorboard)) for c in configs]
     console.rule(f"[bold]finetune: {len(configs)} methods, {workers} at a time")
     start = time.perf_counter()
     runs: dict[str, Artifact] = {}
@@ -131,8 +132,8 @@ def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path,
         steps = {c.method: c.steps for c in configs}
         bars = {c.method: bar.add_task(f"finetune {c.method}", total=c.steps, status="queued")
                 for c in configs}
-        jobs = {pool.submit(_finetune_job, c, set_path, runs_dir / c.method, updates): c.method
-                for c in configs}
+        jobs = {pool.submit(_finetune_job, c, set_path, runs_dir / c.method, updates,
+                            tensorboard): c.method for c in configs}
         pending = set(jobs)
         while pending:
             finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
@@ -153,10 +154,11 @@ def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path,
 
 
 def pipeline(scale: str, task: str = "put-near", out: Path | None = None, workers: int = 1,
-             device: str = "cpu", quiet: bool = False) -> Artifact:
+             device: str = "cpu", quiet: bool = False, tensorboard: bool = True) -> Artifact:
     """Run the whole chain at ``scale``; returns the report artifact.
 
-    ``workers``: collect's processes, and how many finetune methods train at once.
+    ``workers``: collect's processes, and how many finetune methods train at once;
+    ``tensorboard``: the training stages write TensorBoard event files.
     """
     if scale not in SCALES:
         raise EscError(f"--scale {scale}: unknown; choose one of {', '.join(SCALES)}")
@@ -170,10 +172,10 @@ def pipeline(scale: str, task: str = "put-near", out: Path | None = None, worker
                                                 quiet=quiet))
     vae = _stage("train-vae", lambda: train_vae(s.vae, dataset.path, out=root / "vae",
                                                 device=device, resume=True, quiet=quiet,
-                                                threads=1))
+                                                threads=1, tensorboard=tensorboard))
     sf = _stage("train-sf", lambda: train_sf(s.sf, dataset.path, vae.path, out=root / "sf",
                                              device=device, resume=True, quiet=quiet,
-                                             threads=1))
+                                             threads=1, tensorboard=tensorboard))
     embodied_set = _stage("build-set", lambda: build_set(
         s.build_set, dataset.path, sf.path, out=root / "set", device=device, quiet=quiet))
     configs = [
@@ -182,7 +184,7 @@ def pipeline(scale: str, task: str = "put-near", out: Path | None = None, worker
                        hyper=s.hyper, **task_options)
         for method in METHODS
     ]
-    runs = _finetune_all(configs, embodied_set.path, root / "runs", workers, quiet)
+    runs = _finetune_all(configs, embodied_set.path, root / "runs", workers, quiet, tensorboard)
     report = _stage("eval", lambda: evaluate(EvalConfig(), [r.path for r in runs],
                                              out=root / "report"))
     summary = read_summary(report)

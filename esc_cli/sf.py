@@ -46,7 +46,10 @@ from esc_cli.networks import (
     torch_threads,
     within_domain_shuffle,
 )
+from esc_cli.tblog import ScalarLog
 from esc_cli.vae import (
+    LOG_EVERY,
+    Rate,
     check_runtime,
     dataset_layout,
     eval_ranges,
@@ -263,19 +266,20 @@ def evaluate(heads: Heads, vae, held: dict, config: SFConfig, device: torch.devi
 # -- the stage -------------------------------------------------------------------------------
 def train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path | None = None,
              device: str = "cpu", checkpoint_every: int = 500, resume: bool = False,
-             force: bool = False, quiet: bool = False, threads: int = 0
-             ) -> tuple[Artifact, bool]:
-    """Run the stage; returns the artifact and whether it already existed (skipped)."""
+             force: bool = False, quiet: bool = False, threads: int = 0,
+             tensorboard: bool = True) -> tuple[Artifact, bool]:
+    """Run the stage; returns the artifact and whether it already existed (skipped).
+    ``tensorboard``: write TensorBoard event files into the artifact (not part of its id)."""
     config.validate()
     check_runtime(checkpoint_every, threads)
     with torch_threads(threads):
         return _train_sf(config, dataset, vae, out, device, checkpoint_every, resume, force,
-                         quiet)
+                         quiet, tensorboard)
 
 
 def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path | None,
-              device: str, checkpoint_every: int, resume: bool, force: bool, quiet: bool
-              ) -> tuple[Artifact, bool]:
+              device: str, checkpoint_every: int, resume: bool, force: bool, quiet: bool,
+              tensorboard: bool) -> tuple[Artifact, bool]:
     dev = resolve_device(device)
     ds = open_artifact(dataset, kind="dataset")
     vae_artifact = open_artifact(vae, kind="vae")
@@ -288,7 +292,8 @@ def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path 
                    "n_actions": N_ACTIONS}
     writer = ArtifactWriter("sf", full_config, inputs={"dataset": ds, "vae": vae_artifact},
                             out=out, force=force,
-                            runtime={"device": str(dev), "checkpoint_every": checkpoint_every})
+                            runtime={"device": str(dev), "checkpoint_every": checkpoint_every,
+                                     "tensorboard": tensorboard})
     existing = writer.existing()
     if existing is not None:
         return existing, True
@@ -325,10 +330,12 @@ def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path 
 
     history: list[dict] = []
     t0 = time.perf_counter()
-    with progress(quiet) as bar:
+    log = ScalarLog(partial, tensorboard, resume_step=step)
+    with log, progress(quiet) as bar:
         task = bar.add_task("train-sf", total=config.steps, completed=step,
                             status=f"resumed at step {step}" if step else "")
         batches = iter(loader)
+        rate = Rate(step, config.batch_size)
         while step < config.steps:
             batch = to_tensor(next(batches), dev)
             phi = vae_net.encode_mean(cumulant_views(batch, config.cumulant))  # (B,d), frozen
@@ -344,6 +351,12 @@ def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path 
                 bar.update(task, completed=step, status=(
                     f"td {recent['td']:.4f}  mi {recent['mi']:.3f}  "
                     f"adv_ce {recent['adv_ce']:.3f}  adv_acc {recent['adv_acc']:.2f}"))
+            if step % LOG_EVERY == 0 or step == config.steps:
+                recent = {k: float(np.mean([h[k] for h in history[-LOG_EVERY:]])) for k in parts}
+                log.scalars(step, {"loss/td": recent["td"], "loss/adversary_ce": recent["adv_ce"],
+                                   "train/mi_jsd": recent["mi"],
+                                   "train/adversary_accuracy": recent["adv_acc"],
+                                   "train/samples_per_s": rate(step)})
             if step % checkpoint_every == 0 and step < config.steps:
                 save_checkpoint(checkpoint, {
                     **{name: net.state_dict() for name, net in trained_nets.items()},
@@ -351,10 +364,11 @@ def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path 
                     "step": step, "loader": asdict(loader.state), "rng": rng_state(dev),
                     "shuffle_rng": shuffle_gen.get_state()})
         batches.close()
-    seconds = time.perf_counter() - t0
-
-    held = read_ranges(group, eval_ranges(heldout, config.eval_per_domain), FIELDS)
-    metrics = evaluate(heads, vae_net, held, config, dev, n_domains)
+        seconds = time.perf_counter() - t0
+        held = read_ranges(group, eval_ranges(heldout, config.eval_per_domain), FIELDS)
+        metrics = evaluate(heads, vae_net, held, config, dev, n_domains)
+        # the MI estimate and the domain probes on held-out rows, at the last step
+        log.scalars(step, {f"heldout/{k}": v for k, v in metrics.items()})
     trained = (step - resumed_from) * config.batch_size
     last = history[-100:]
     writer.metrics = {

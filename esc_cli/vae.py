@@ -22,9 +22,11 @@ from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, damaged, open_
 from esc_cli.console import progress
 from esc_cli.data import OBS_SHAPE, LoaderState, RandomBatches, iter_batches, open_dataset, split
 from esc_cli.networks import CATEGORIES, CHANNELS, VAE, torch_threads
+from esc_cli.tblog import ScalarLog
 
 MODEL_FILE = "model.safetensors"
 CHECKPOINT = "checkpoint.pt"
+LOG_EVERY = 50  # steps between TensorBoard points of the training stages
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,19 @@ def to_tensor(batch: dict, device: torch.device) -> dict:
     return {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in batch.items()}
 
 
+class Rate:
+    """Samples per second since the previous call (for the TensorBoard curves)."""
+
+    def __init__(self, step: int, per_step: int):
+        self.step, self.per_step, self.time = step, per_step, time.perf_counter()
+
+    def __call__(self, step: int) -> float | None:
+        now = time.perf_counter()
+        seconds, steps = now - self.time, step - self.step
+        self.step, self.time = step, now
+        return steps * self.per_step / seconds if seconds > 0 and steps > 0 else None
+
+
 # -- loading -------------------------------------------------------------------------------
 def load_trained(artifact: Artifact | str | Path, kind: str, build) -> tuple[Artifact, object]:
     """Open a trained artifact of ``kind`` and load its weights into ``build(config)``."""
@@ -179,25 +194,28 @@ def evaluate(model: VAE, obs: np.ndarray, device: torch.device, seed: int,
 # -- the stage -------------------------------------------------------------------------------
 def train_vae(config: VAEConfig, dataset: Path | str, out: Path | None = None,
               device: str = "cpu", checkpoint_every: int = 500, resume: bool = False,
-              force: bool = False, quiet: bool = False, threads: int = 0
-              ) -> tuple[Artifact, bool]:
-    """Run the stage; returns the artifact and whether it already existed (skipped)."""
+              force: bool = False, quiet: bool = False, threads: int = 0,
+              tensorboard: bool = True) -> tuple[Artifact, bool]:
+    """Run the stage; returns the artifact and whether it already existed (skipped).
+    ``tensorboard``: write TensorBoard event files into the artifact (not part of its id)."""
     config.validate()
     check_runtime(checkpoint_every, threads)
     with torch_threads(threads):
-        return _train_vae(config, dataset, out, device, checkpoint_every, resume, force, quiet)
+        return _train_vae(config, dataset, out, device, checkpoint_every, resume, force, quiet,
+                          tensorboard)
 
 
 def _train_vae(config: VAEConfig, dataset: Path | str, out: Path | None, device: str,
-               checkpoint_every: int, resume: bool, force: bool, quiet: bool
-               ) -> tuple[Artifact, bool]:
+               checkpoint_every: int, resume: bool, force: bool, quiet: bool,
+               tensorboard: bool) -> tuple[Artifact, bool]:
     dev = resolve_device(device)
     ds = open_artifact(dataset, kind="dataset")
     group = open_dataset(ds)
     n_domains, per_domain, train_ranges, heldout = dataset_layout(ds, config.holdout)
     full_config = {**asdict(config), "obs_shape": list(OBS_SHAPE), "categories": list(CATEGORIES)}
     writer = ArtifactWriter("vae", full_config, inputs={"dataset": ds}, out=out, force=force,
-                            runtime={"device": str(dev), "checkpoint_every": checkpoint_every})
+                            runtime={"device": str(dev), "checkpoint_every": checkpoint_every,
+                                     "tensorboard": tensorboard})
     existing = writer.existing()
     if existing is not None:
         return existing, True
@@ -221,10 +239,12 @@ def _train_vae(config: VAEConfig, dataset: Path | str, out: Path | None, device:
 
     losses: list[float] = []
     t0 = time.perf_counter()
-    with progress(quiet) as bar:
+    log = ScalarLog(partial, tensorboard, resume_step=step)
+    with log, progress(quiet) as bar:
         task = bar.add_task("train-vae", total=config.steps, completed=step,
                             status=f"resumed at step {step}" if step else "")
         batches = iter(loader)
+        rate = Rate(step, config.batch_size)
         while step < config.steps:
             obs = to_tensor(next(batches), dev)["obs"]  # (B,7,7,3) uint8
             loss, parts = model.loss(obs, beta=config.beta)
@@ -237,15 +257,19 @@ def _train_vae(config: VAEConfig, dataset: Path | str, out: Path | None, device:
                 bar.update(task, completed=step, status=(
                     f"-elbo {np.mean(losses[-25:]):.2f}  nll {parts['nll']:.2f}  "
                     f"kl {parts['kl']:.2f}"))
+            if step % LOG_EVERY == 0 or step == config.steps:
+                log.scalars(step, {"loss/neg_elbo": np.mean(losses[-LOG_EVERY:]),
+                                   "loss/recon_nll": parts["nll"], "loss/kl": parts["kl"],
+                                   "train/samples_per_s": rate(step)})
             if step % checkpoint_every == 0 and step < config.steps:
                 save_checkpoint(checkpoint, {
                     "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                     "step": step, "loader": asdict(loader.state), "rng": rng_state(dev)})
         batches.close()
-    seconds = time.perf_counter() - t0
-
-    held = read_ranges(group, eval_ranges(heldout, config.eval_per_domain), ("obs",))["obs"]
-    metrics = evaluate(model, held, dev, seed=config.seed)
+        seconds = time.perf_counter() - t0
+        held = read_ranges(group, eval_ranges(heldout, config.eval_per_domain), ("obs",))["obs"]
+        metrics = evaluate(model, held, dev, seed=config.seed)
+        log.scalars(step, {f"heldout/{k}": v for k, v in metrics.items()})
     trained = (step - resumed_from) * config.batch_size
     writer.metrics = {
         **{k: round(v, 5) for k, v in metrics.items()},

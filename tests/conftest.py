@@ -45,6 +45,20 @@ def tiny_set(tiny_dataset, tmp_path_factory):
     return built
 
 
+@pytest.fixture(scope="session")
+def smoke_pipeline(tmp_path_factory):
+    """``esc pipeline --scale smoke`` run once for the whole session (about 25 s): its output
+    directory and the CLI result. Tests read it; a test that changes things copies it."""
+    from typer.testing import CliRunner
+
+    from esc_cli.cli import app
+
+    out = tmp_path_factory.mktemp("pipeline") / "pipe"
+    result = CliRunner().invoke(app, ["pipeline", "--scale", "smoke", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    return out, result
+
+
 @pytest.fixture
 def edit_manifest():
     """``edit_manifest(path, edit)``: see :func:`rewrite_manifest`."""

@@ -14,9 +14,8 @@ runner = CliRunner()
 STAGES = ("dataset", "vae", "sf", "set", "report")
 
 
-def test_smoke_pipeline_end_to_end_and_rerun_reuses(tmp_path):
-    out = tmp_path / "pipe"
-    result = runner.invoke(app, ["pipeline", "--scale", "smoke", "--out", str(out)])
+def test_smoke_pipeline_end_to_end_and_rerun_reuses(smoke_pipeline):
+    out, result = smoke_pipeline
     assert result.exit_code == 0, result.output
     kinds = {name: open_artifact(out / name).kind for name in STAGES}
     assert kinds == {"dataset": "dataset", "vae": "vae", "sf": "sf", "set": "set",
