@@ -37,6 +37,9 @@ PARTIAL_MARK = "partial.json"
 HASH = "blake2b"  # the files' hash: hashlib.blake2b, 32-byte digest, hex
 HASH_BLOCK = 1 << 20
 DEFAULT_ROOT = Path("artifacts")
+# the command line of the ``esc`` process, as JSON (set by the CLI's entry point, inherited
+# by its workers): a partial directory records it, so ``esc ls`` can say how to resume
+COMMAND_ENV = "ESC_COMMAND"
 
 
 class EscError(Exception):
@@ -199,21 +202,27 @@ def listed_files(manifest: dict) -> dict:
     return files if isinstance(files, dict) else {}
 
 
-def check_intact(path: Path, manifest: dict) -> None:
-    """The cheap checks on open: the id still matches the config, and every listed file is
-    there with its size. Manifests from before ``files`` existed pass on the first alone."""
-    rebuild = REBUILD.get(manifest["kind"], "build it again")
+def intact_problem(path: Path, manifest: dict) -> str | None:
+    """What the cheap checks on open find wrong, in a few words, or None: the id still
+    matches the config, and every listed file is there with its size."""
     if expected_id(manifest) != manifest["id"]:
-        raise damaged(path, "manifest.json was edited: its id no longer matches its config "
-                      "and inputs", rebuild)
+        return "manifest.json was edited: its id no longer matches its config and inputs"
     for name, entry in listed_files(manifest).items():
         file = path / name
         if not file.is_file():
-            raise damaged(path, f"{name} is missing", rebuild)
+            return f"{name} is missing"
         size = file.stat().st_size
         if size != entry["bytes"]:
-            raise damaged(path, f"{name} has {size:,} bytes, its manifest says "
-                          f"{entry['bytes']:,}", rebuild)
+            return f"{name} has {size:,} bytes, its manifest says {entry['bytes']:,}"
+    return None
+
+
+def check_intact(path: Path, manifest: dict) -> None:
+    """The cheap checks on open (:func:`intact_problem`) as one line. Manifests from before
+    ``files`` existed pass on the id alone."""
+    problem = intact_problem(path, manifest)
+    if problem is not None:
+        raise damaged(path, problem, REBUILD.get(manifest["kind"], "build it again"))
 
 
 def _partial_dir(out: Path) -> Path:
@@ -279,7 +288,14 @@ class ArtifactWriter:
             if mark.get("id") != self.id or self.force:
                 shutil.rmtree(self.partial)
         self.partial.mkdir(parents=True, exist_ok=True)
-        (self.partial / PARTIAL_MARK).write_text(json.dumps({"id": self.id, "kind": self.kind}))
+        mark = {"id": self.id, "kind": self.kind}
+        try:
+            command = json.loads(os.environ.get(COMMAND_ENV) or "null")
+        except ValueError:
+            command = None
+        if isinstance(command, list):
+            mark["command"] = command
+        (self.partial / PARTIAL_MARK).write_text(json.dumps(mark))
         return self.partial
 
     def resumable(self) -> bool:

@@ -116,6 +116,42 @@ def info(
         console.print(summary_table(artifact))
 
 
+@app.command("ls")
+@user_errors
+def ls(
+    directory: Annotated[Path, typer.Argument(help="Where to look (default: artifacts/).")] = (
+        Path("artifacts")),
+    kind: Annotated[str | None, typer.Option(
+        help="Only this kind (dataset, vae, sf, set, run, report, diagnosis); with --tree, "
+             "the subtrees that start at it.")] = None,
+    tree: Annotated[bool, typer.Option("--tree", help="Show the lineage as a tree.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the rows as a JSON list.")] = (
+        False),
+) -> None:
+    """List every artifact under a directory: kind, id, path, created, config, headline."""
+    from rich.console import Console
+
+    from esc_cli import listing
+
+    listing.check_kind(kind)
+    entries = listing.find(directory)
+    if as_json:
+        sys.stdout.write(json.dumps(listing.rows(entries, directory, kind), indent=2,
+                                    ensure_ascii=False) + "\n")
+        return
+    shown = [e for e in entries if kind is None or e.kind == kind]
+    if not shown:
+        console.print(f"no {kind + ' ' if kind else ''}artifacts under {directory}",
+                      highlight=False)
+        return
+    # the listing is the output: stdout; a tree line is never cut (the table folds instead)
+    out = Console(width=10_000) if tree else Console()
+    if tree:
+        out.print(listing.tree(entries, directory, kind))
+    else:
+        out.print(listing.table(shown, directory))
+
+
 @app.command()
 @user_errors
 def verify(
@@ -492,4 +528,8 @@ def pipeline(
 
 
 def main() -> None:
+    from esc_cli.artifacts import COMMAND_ENV
+
+    # recorded in partial directories, so esc ls can say how to resume (workers inherit it)
+    os.environ[COMMAND_ENV] = json.dumps(["esc", *sys.argv[1:]])
     app()
