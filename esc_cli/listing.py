@@ -225,8 +225,8 @@ COLUMNS = ("kind", "id", "path", "created", "config", "metric")
 
 def table(entries: list[Entry], root: Path) -> Table:
     out = Table(title=f"{len(entries)} artifacts under {root}")
-    for column in COLUMNS:
-        out.add_column(column, overflow="fold")
+    for column in COLUMNS:  # short columns stay on one line; the long ones fold
+        out.add_column(column, overflow="fold", no_wrap=column in ("kind", "id", "created"))
     for e in entries:
         style = STATUS_STYLE[e.status]
         out.add_row(*(escape(v) for v in (e.kind or "?", e.short_id, shown_path(e.path, root),
