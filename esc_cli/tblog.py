@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import shutil
+import uuid
 from pathlib import Path
 
 TB_DIR = "tensorboard"
@@ -36,7 +37,10 @@ class ScalarLog:
 
             # purge_step: the points after the checkpoint go (the resumed run logs them again)
             purge = resume_step + 1 if resume_step else None
-            self.writer = SummaryWriter(str(log_dir), purge_step=purge, flush_secs=FLUSH_SECS)
+            # the file name holds the second it was opened: an attempt resumed within the same
+            # second would otherwise reopen (and overwrite) the interrupted attempt's file
+            self.writer = SummaryWriter(str(log_dir), purge_step=purge, flush_secs=FLUSH_SECS,
+                                        filename_suffix=f".{uuid.uuid4().hex[:8]}")
 
     @property
     def enabled(self) -> bool:
