@@ -27,3 +27,8 @@ for name in default next gamma0.5 gamma0.8 gamma0.99 lambda-l0 lambda-l10 lambda
 done
 set_ default-k1000 $S/sf-default 1000
 set_ default-k50000 $S/sf-default 50000
+# the best of each factor by offline_success_embodied (README, sweep table), combined:
+# cumulant next, gamma 0.8, latent dim 128, lambda_l 0, lambda_u 0, K 50,000 (and 10,000)
+VAE=$S/vae-128 sf best --cumulant next --gamma 0.8 --lambda-l 0 --lambda-u 0
+set_ best-k10000 $S/sf-best 10000
+set_ best-k50000 $S/sf-best 50000
