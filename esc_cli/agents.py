@@ -30,16 +30,25 @@ def dqn_target(reward, terminated, q_next, gamma: float):
     return reward + gamma * (1.0 - terminated) * q_next.max(dim=-1).values
 
 
-def embodied_q_target(reward, terminated, q_next, next_protos, v_of_proto, gamma: float):
+def embodied_q_target(reward, terminated, q_next, next_protos, v_of_proto, gamma: float,
+                      mix: float = 1.0):
     """Q's target r + gamma * V_proj(Pi(x', argmax_a' Q(x', a'))), from the target nets.
 
-    q_next (..., 6) = Q_target(x', .); next_protos (..., 6) = the prototype index of
-    Pi(x', a') for every a'; ``v_of_proto`` maps prototype indices (...) to V_proj's target
-    value (...): the network on the prototype's vector online, a table lookup in diagnose.
+    q_next (..., 6) = Q_target(x', .); next_protos (..., 6) = the key of V_proj's input for
+    every (x', a'): the prototype index of Pi(x', a') (or, with ``v_input=psi``, the pair's
+    row of the psi table); ``v_of_proto`` maps keys (...) to V_proj's target value (...):
+    the network on the key's vector online, a table lookup in diagnose.
+
+    ``mix`` (the ``q_target_mix`` ablation, beta): the bootstrap becomes
+    beta * V_proj(Pi(x', a*)) + (1 - beta) * max_a' Q_target(x', a'); 1 is Algorithm 2
+    (exactly: the mix is not computed), 0 is DQN's target (exactly).
     """
     best = q_next.argmax(dim=-1, keepdim=True)  # (..., 1): a* = argmax_a' Q_target(x', a')
     e_next = next_protos.gather(-1, best).squeeze(-1)  # (...): Pi(x', a*)
-    return reward + gamma * (1.0 - terminated) * v_of_proto(e_next)
+    bootstrap = v_of_proto(e_next)  # (...)
+    if mix != 1.0:
+        bootstrap = mix * bootstrap + (1.0 - mix) * q_next.max(dim=-1).values
+    return reward + gamma * (1.0 - terminated) * bootstrap
 
 
 def embodied_v_target(reward, terminated, q_next, gamma: float):
@@ -65,7 +74,7 @@ class Agent:
         self.prototypes = None
         if method == "dqn-embodied":
             self.prototypes = pretrained.projection.prototypes  # (K, d)
-            d = self.prototypes.shape[1]
+            d = self.prototypes.shape[1]  # psi has the prototypes' size
             v_seeds = [s + 7_919_000 for s in seeds]  # a stream of its own per seed
             self.v = BatchedMLP(n, [d, *hyper.v_hidden, 1], v_seeds)
             self.v_target = copy.deepcopy(self.v)
@@ -84,9 +93,16 @@ class Agent:
             return x
         return torch.cat([x, self.texts.vectors[text_ids]], dim=-1)  # (N, B, 147 + 384)
 
+    def v_vectors(self) -> torch.Tensor:
+        """What V_proj's keys index: the prototypes (K, d), or with ``v_input=psi`` every
+        seen view's psi(x, a) for the 6 actions, (V * 6, d), row view * 6 + a."""
+        if self.hyper.v_input == "psi":
+            return self.views.values["psi"].flatten(0, 1)
+        return self.prototypes
+
     def v_target_of_proto(self, index: torch.Tensor) -> torch.Tensor:
-        """V_proj's target net on prototypes ``index`` (N, B) -> (N, B)."""
-        return self.v_target(self.prototypes[index]).squeeze(-1)
+        """V_proj's target net on keys ``index`` (N, B) -> (N, B)."""
+        return self.v_target(self.v_vectors()[index]).squeeze(-1)
 
     def sync_targets(self) -> None:
         self.q_target.load_state_dict(self.q.state_dict())
@@ -101,7 +117,7 @@ class Agent:
             q_next = self.q_target(batch["next_input"])  # (N, B, 6)
             if self.method == "dqn-embodied":
                 y_q = embodied_q_target(reward, terminated, q_next, batch["next_protos"],
-                                        self.v_target_of_proto, h.gamma)
+                                        self.v_target_of_proto, h.gamma, h.q_target_mix)
                 y_v = embodied_v_target(reward, terminated, q_next, h.gamma)
             else:
                 y_q = dqn_target(reward, terminated, q_next, h.gamma)  # (N, B)
@@ -112,7 +128,7 @@ class Agent:
         self.q_opt.step()
         losses = {"q_loss": q_loss.item() / len(reward)}
         if self.method == "dqn-embodied":
-            e = self.prototypes[batch["protos"]]  # (N, B, d): Pi(x, a)
+            e = self.v_vectors()[batch["protos"]]  # (N, B, d): Pi(x, a), or psi(x, a)
             v_loss = per_seed_mse(self.v(e).squeeze(-1), y_v)
             self.v_opt.zero_grad()
             v_loss.backward()

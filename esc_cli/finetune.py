@@ -85,8 +85,12 @@ class EmbodiedHyper(DQNHyper):
 
     v_hidden: tuple[int, ...] = (256, 256)
     v_learning_rate: float = 2.5e-4
+    # ablations (ours, not the paper's); the defaults are Algorithm 2 exactly
+    v_input: str = "prototype"  # V_proj's input: Pi(x, a) (prototype) or psi(x, a) itself
+    q_target_mix: float = 1.0  # beta: Q bootstraps beta * V_proj + (1 - beta) * max Q
 
 
+V_INPUTS = ("prototype", "psi")
 HYPER = {"dqn-embodied": EmbodiedHyper, "dqn": DQNHyper, "er": ERHyper,
          "dqn-vae": DQNVAEHyper, "dqn-no-text": DQNNoTextHyper}
 
@@ -124,6 +128,12 @@ def _check_hyper(h: DQNHyper) -> None:
         raise EscError(f"--hp exploration_fraction={h.exploration_fraction}: must be in (0, 1]")
     if any(w < 1 for w in h.hidden + getattr(h, "v_hidden", ())):
         raise EscError("--hp hidden sizes must be at least 1")
+    if isinstance(h, EmbodiedHyper):
+        if h.v_input not in V_INPUTS:
+            raise EscError(f"--hp v_input={h.v_input}: must be one of {', '.join(V_INPUTS)}")
+        if not 0.0 <= h.q_target_mix <= 1.0:
+            raise EscError(f"--hp q_target_mix={h.q_target_mix}: must be in [0, 1] (1 is "
+                           "Algorithm 2, 0 is DQN's target)")
 
 
 @dataclass(frozen=True)
@@ -221,7 +231,9 @@ class Runner:
         features = {}
         if method == "dqn-vae":
             features["phi"] = pretrained.vae.encode_mean
-        if method == "dqn-embodied":
+        if method == "dqn-embodied" and hyper.v_input == "psi":
+            features["psi"] = pretrained.sf  # (B, 6, d): V_proj's input is psi itself
+        elif method == "dqn-embodied":
             features["protos"] = sf_projector(pretrained.sf, pretrained.projection)
         self.views = ViewTable(features)
         self.texts = None if method == "dqn-no-text" else TextTable()
@@ -319,12 +331,19 @@ class Runner:
             batch = {"input": agent.inputs(None, b["obs"], b["text"]),
                      "next_input": agent.inputs(None, b["next_obs"], b["next_text"])}
             if self.config.method == "dqn-embodied":
-                protos = self.views.values["protos"]  # (V, 6)
-                batch["protos"] = protos[b["obs"]].gather(-1, b["action"][..., None]).squeeze(-1)
-                batch["next_protos"] = protos[b["next_obs"]]  # (N, B, 6)
+                batch["protos"] = self.v_keys(b["obs"]).gather(
+                    -1, b["action"][..., None]).squeeze(-1)  # (N, B)
+                batch["next_protos"] = self.v_keys(b["next_obs"])  # (N, B, 6)
             return {**batch, "reward": b["reward"], "terminated": b["terminated"],
                     "action": b["action"]}
         return self._sample_er(rows)
+
+    def v_keys(self, rows: torch.Tensor) -> torch.Tensor:
+        """Keys (..., 6) into :meth:`Agent.v_vectors` of view rows (...) for each action: the
+        prototype index of Pi(x, a), or with ``v_input=psi`` the psi table's row x * 6 + a."""
+        if self.hyper.v_input == "psi":
+            return rows[..., None] * N_ACTIONS + torch.arange(N_ACTIONS)
+        return self.views.values["protos"][rows]
 
     def _sample_er(self, rows: torch.Tensor) -> dict:
         pre, replay, agent = self.pretrain, self.replay, self.agent

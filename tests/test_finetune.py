@@ -97,6 +97,68 @@ def test_update_moves_q_toward_its_target_and_v_toward_its_own(tiny_set):
     assert not torch.equal(before_q.layers[0].weight, agent.q.layers[0].weight)
 
 
+# -- the two ablations of Algorithm 2 (ours) --------------------------------------------------
+def filled_embodied_runner(tiny_set, **hyper):
+    config = small("dqn-embodied", 2)
+    config = ft.FinetuneConfig(**{**config.__dict__, "hyper": {**config.hyper, **hyper}})
+    r = runner(config, tiny_set.path)
+    for t in range(80):
+        r.env_step(r.act(t))
+    return r
+
+
+def test_q_target_mix_0_is_exactly_dqns_target_and_1_is_algorithm2(tiny_set):
+    r = filled_embodied_runner(tiny_set, q_target_mix="0")
+    assert r.hyper.q_target_mix == 0.0
+    agent, batch = r.agent, r.sample()
+    reward, terminated = batch["reward"], batch["terminated"]
+    with torch.no_grad():
+        q_next = agent.q_target(batch["next_input"])
+        mixed = {beta: agents.embodied_q_target(reward, terminated, q_next, batch["next_protos"],
+                                                 agent.v_target_of_proto, 0.99, beta)
+                 for beta in (0.0, 0.5, 1.0)}
+        plain = agents.embodied_q_target(reward, terminated, q_next, batch["next_protos"],
+                                         agent.v_target_of_proto, 0.99)
+        v_star = agent.v_target_of_proto(batch["next_protos"].gather(
+            -1, q_next.argmax(-1, keepdim=True)).squeeze(-1))
+    assert torch.equal(mixed[0.0], agents.dqn_target(reward, terminated, q_next, 0.99))
+    assert torch.equal(mixed[1.0], plain)  # the default is Algorithm 2, untouched
+    by_hand = reward + 0.99 * (1 - terminated) * (0.5 * v_star + 0.5 * q_next.max(-1).values)
+    torch.testing.assert_close(mixed[0.5], by_hand)
+    assert not torch.equal(mixed[0.0], plain)
+    assert agent.update(batch).keys() == {"q_loss", "v_loss"}
+
+
+def test_v_input_psi_feeds_v_proj_psi_itself(tiny_set):
+    from esc_cli.sf import load_sf
+
+    r = filled_embodied_runner(tiny_set, v_input="psi")
+    assert "psi" in r.views.values and "protos" not in r.views.values
+    batch = r.sample()
+    fed = r.agent.v_vectors()[batch["protos"]]  # (N, B, d): what V_proj is given
+    sf = load_sf(tiny_set.input_artifact("sf"))
+    view_rows, actions = batch["protos"] // 6, batch["protos"] % 6  # key = row * 6 + a
+    assert torch.equal(actions, batch["action"])
+    with torch.no_grad():
+        psi = sf.psi(r.views.views[view_rows.flatten()], actions.flatten())  # (N*B, d)
+    torch.testing.assert_close(fed.flatten(0, 1), psi, atol=1e-6, rtol=1e-5)
+    assert r.agent.update(batch).keys() == {"q_loss", "v_loss"}
+    nxt = r.agent.v_vectors()[batch["next_protos"]]  # (N, B, 6, d): psi(x', a') for every a'
+    assert nxt.shape[-2:] == (6, psi.shape[-1])
+
+
+def test_the_ablations_are_recorded_in_the_config(tmp_path, tiny_set):
+    base, _ = ft.finetune(small("dqn-embodied", 1, steps=60), tiny_set.path,
+                          out=tmp_path / "a", quiet=True)
+    assert base.config["hyper"]["v_input"] == "prototype"
+    assert base.config["hyper"]["q_target_mix"] == 1.0
+    config = small("dqn-embodied", 1, steps=60)
+    mixed = ft.FinetuneConfig(**{**config.__dict__, "hyper": {**config.hyper,
+                                                              "q_target_mix": "0.5"}})
+    other, _ = ft.finetune(mixed, tiny_set.path, out=tmp_path / "b", quiet=True)
+    assert other.config["hyper"]["q_target_mix"] == 0.5 and other.id != base.id
+
+
 # -- batched networks: each seed only its own slice -----------------------------------------
 def test_batched_layers_keep_seeds_apart():
     alone = BatchedMLP(1, [5, 4, 3], seeds=[7])
@@ -247,6 +309,8 @@ def test_cli_writes_curves_weights_and_config(tmp_path):
     (["--task", "goal", "--method", "dqn", "--seeds", "0"], "--seeds 0"),
     (["--task", "goal", "--method", "dqn", "--hp", "lr=1"], "not a hyperparameter"),
     (["--task", "goal", "--method", "dqn", "--hp", "batch_size=big"], "expected a int"),
+    (["--task", "goal", "--method", "dqn", "--hp", "q_target_mix=0.5"], "not a hyperparameter"),
+    (["--task", "goal", "--method", "er", "--hp", "v_input=psi"], "not a hyperparameter"),
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, args, message):
     out = tmp_path / "run"
@@ -255,6 +319,19 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, args, message):
     assert message in result.output and "Traceback" not in result.output
     assert len(result.output.strip().splitlines()) == 1
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("hp, message", [
+    ("q_target_mix=1.5", "--hp q_target_mix=1.5: must be in [0, 1]"),
+    ("q_target_mix=-0.1", "--hp q_target_mix=-0.1: must be in [0, 1]"),
+    ("v_input=foo", "--hp v_input=foo: must be one of prototype, psi"),
+])
+def test_bad_ablation_values_are_one_line_and_write_nothing(tmp_path, tiny_set, hp, message):
+    out = tmp_path / "run"
+    result = invoke("--task", "goal", "--method", "dqn-embodied", "--set", str(tiny_set.path),
+                    "--hp", hp, "--steps", "10", "--out", str(out))
+    assert result.exit_code == 2 and message in result.output, result.output
+    assert len(result.output.strip().splitlines()) == 1 and not out.exists()
 
 
 def test_an_artifact_of_the_wrong_kind_is_refused(tmp_path, tiny_dataset):
