@@ -129,22 +129,41 @@ class Artifact:
                           REBUILD.get(self.kind, "build it again"))
 
     def input_artifact(self, kind: str) -> Artifact:
-        """Open the input of ``kind`` this artifact was made from (lineage walk)."""
+        """Open the input of ``kind`` this artifact was made from (lineage walk): where its
+        recorded relative path leads from this artifact, else its recorded absolute path;
+        the one whose id matches."""
         if kind not in self.inputs:
             raise EscError(f"{self.path}: this {self.kind} artifact has no '{kind}' input")
         ref = self.inputs[kind]
-        found = open_artifact(input_path(ref), kind=kind)
-        if found.id != ref["id"]:
-            raise EscError(
-                f"{ref['path']}: holds {kind} {found.id[:12]}, but {self.path} was made from "
-                f"{ref['id'][:12]}; point it at the artifact it was built from"
-            )
-        return found
+        candidates = input_paths(self.path, ref)
+        if not candidates:
+            where = " or ".join(str(p) for p in lineage_paths(self.path, ref))
+            raise EscError(f"{self.path}: its {kind} input ({ref['id'][:12]}) is not at {where}; "
+                           f"put it back, or rebuild {self.path.name}")
+        found = None
+        for path in candidates:
+            found = open_artifact(path, kind=kind)
+            if found.id == ref["id"]:
+                return found
+        raise EscError(
+            f"{candidates[-1]}: holds {kind} {found.id[:12]}, but {self.path} was made from "
+            f"{ref['id'][:12]}; point it at the artifact it was built from"
+        )
 
 
-def input_path(ref: dict) -> Path:
-    """Where a manifest's input reference points."""
-    return Path(ref["path"])
+def lineage_paths(artifact_path: Path, ref: dict) -> list[Path]:
+    """Where an input may be: its path relative to the artifact (so a moved or cloned tree
+    keeps its lineage), then the absolute path recorded when it was made."""
+    paths = []
+    if ref.get("relpath"):
+        paths.append(Path(os.path.normpath(Path(artifact_path).absolute() / ref["relpath"])))
+    paths.append(Path(ref["path"]))
+    return list(dict.fromkeys(paths))
+
+
+def input_paths(artifact_path: Path, ref: dict) -> list[Path]:
+    """The places of :func:`lineage_paths` that exist."""
+    return [p for p in lineage_paths(artifact_path, ref) if p.exists()]
 
 
 def read_manifest(path: Path) -> dict | None:
@@ -321,7 +340,8 @@ class ArtifactWriter:
             "config": self.config,
             "runtime": self.runtime,
             "inputs": {
-                k: {"path": str(a.path.resolve()), "id": a.id}
+                k: {"path": str(a.path.resolve()), "id": a.id,
+                    "relpath": os.path.relpath(a.path.resolve(), self.out.resolve())}
                 for k, a in sorted(self.inputs.items())
             },
             "metrics": self.metrics,
@@ -426,7 +446,12 @@ def verify(path: Path, inputs: bool = False) -> list[Verified]:
         results.append(result)
         if inputs:
             manifest = read_manifest(current) or {}
-            todo += [input_path(ref) for ref in manifest.get("inputs", {}).values()]
+            for ref in manifest.get("inputs", {}).values():
+                found = input_paths(current, ref)
+                if not found:
+                    raise EscError(f"{current}: its input {ref['id'][:12]} is not at "
+                                   f"{' or '.join(map(str, lineage_paths(current, ref)))}")
+                todo.append(found[0])
     return results
 
 

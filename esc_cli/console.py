@@ -16,7 +16,7 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from esc_cli.artifacts import Artifact
+from esc_cli.artifacts import Artifact, input_paths
 
 console = Console(stderr=True)
 
@@ -53,7 +53,9 @@ def summary_table(artifact: Artifact, title: str | None = None) -> Table:
     table.add_row("path", str(artifact.path))
     table.add_row("id", manifest["id"])
     for name, ref in manifest.get("inputs", {}).items():
-        table.add_row(f"input {name}", f"{ref['id'][:12]}  {ref['path']}")
+        found = input_paths(artifact.path, ref)
+        where = f"found at {found[0]}" if found else f"not found (made from {ref['path']})"
+        table.add_row(f"input {name}", f"{ref['id'][:12]}  {where}")
     for key, value in manifest.get("config", {}).items():
         table.add_row(f"config.{key}", _fmt(value))
     for key, value in manifest.get("metrics", {}).items():

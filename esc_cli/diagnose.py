@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from esc_cli.agents import dqn_target, embodied_q_target, embodied_v_target
-from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, input_path, open_artifact
+from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, input_paths, open_artifact
 from esc_cli.console import progress
 from esc_cli.domains import N_ACTIONS
 from esc_cli.networks import torch_threads
@@ -277,7 +277,7 @@ def pretrain_distance(set_art: Artifact, sf_net, projection, samples: int) -> fl
 
     sf_art = set_art.input_artifact("sf")
     ref = sf_art.inputs.get("dataset")
-    if ref is None or not input_path(ref).exists():
+    if ref is None or not input_paths(sf_art.path, ref):
         return None  # the dataset is elsewhere: the gap is not measured (a damaged one is refused)
     dataset = sf_art.input_artifact("dataset")
     n_domains, _, _, heldout = dataset_layout(dataset, float(sf_art.config["holdout"]))

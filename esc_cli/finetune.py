@@ -31,8 +31,8 @@ import torch
 from safetensors.torch import save_file
 
 from esc_cli.agents import Agent
-from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
-from esc_cli.console import progress
+from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, input_paths, open_artifact
+from esc_cli.console import console, progress
 from esc_cli.domains import N_ACTIONS, VIEW
 from esc_cli.networks import torch_threads
 from esc_cli.tables import PretrainData, Replay, ViewTable, sf_projector
@@ -192,6 +192,11 @@ def open_pretrained(method: str, set_path: Path | None) -> Pretrained:
                        "(esc build-set); the sf, vae and dataset are found through it")
     set_art = open_artifact(set_path, kind="set")
     sf_art = set_art.input_artifact("sf")
+    dataset_ref = sf_art.inputs.get("dataset")
+    if method != "er" and dataset_ref and not input_paths(sf_art.path, dataset_ref):
+        console.print(f"[yellow]note:[/yellow] the set's dataset ({dataset_ref['id'][:12]}) is "
+                      f"not here; {method} does not need it (er does)", highlight=False,
+                      soft_wrap=True)
     if method == "dqn-embodied":
         from esc_cli.embodied_set import load_set
         from esc_cli.projection import Projection

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
 
 from esc_cli.artifacts import (
     SCHEMAS,
@@ -14,6 +17,7 @@ from esc_cli.artifacts import (
     default_out,
     open_artifact,
 )
+from esc_cli.cli import app
 
 
 def make(tmp_path, name="a", config=None, kind="dataset", inputs=None):
@@ -122,3 +126,82 @@ def test_lineage_survives_a_change_of_working_directory(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path / "elsewhere")
     vae = open_artifact(tmp_path / "v")
     assert vae.input_artifact("dataset").id == dataset.id
+
+
+# -- lineage that survives a move --------------------------------------------------------------
+@pytest.fixture(scope="module")
+def chain_root(tmp_path_factory):
+    """A real dataset -> vae -> sf -> set chain under one directory, tiny sizes."""
+    from esc_cli.collect import CollectConfig, collect
+    from esc_cli.embodied_set import BuildSetConfig, build_set
+    from esc_cli.sf import SFConfig, train_sf
+    from esc_cli.vae import VAEConfig, train_vae
+
+    root = tmp_path_factory.mktemp("tree") / "pipeline"
+    ds, _ = collect(CollectConfig(domains=2, samples_per_domain=400, episode_length=40),
+                    workers=1, out=root / "dataset", quiet=True)
+    vae, _ = train_vae(VAEConfig(latent_dim=4, hidden=16, steps=5, batch_size=32,
+                                 eval_per_domain=10), ds.path, out=root / "vae", quiet=True,
+                       threads=1)
+    sf, _ = train_sf(SFConfig(steps=5, batch_size=32, hidden=16, head_hidden=8,
+                              eval_per_domain=10), ds.path, vae.path, out=root / "sf",
+                     quiet=True, threads=1)
+    build_set(BuildSetConfig(k=4, max_iter=2), ds.path, sf.path, out=root / "set", quiet=True)
+    return root
+
+
+def moved_copy(chain_root, tmp_path):
+    moved = tmp_path / "elsewhere" / "copied-tree"
+    shutil.copytree(chain_root, moved)
+    return moved
+
+
+FINETUNE = ["finetune", "--task", "put-near", "--seeds", "1", "--steps", "40",
+            "--eval-every", "20", "--eval-episodes", "1", "--max-episode-steps", "20",
+            "--hp", "learning_starts=10", "--hp", "hidden=8"]
+
+
+def test_a_moved_tree_keeps_its_lineage(chain_root, tmp_path, monkeypatch):
+    moved = moved_copy(chain_root, tmp_path)
+    set_manifest = json.loads((moved / "set" / "manifest.json").read_text())
+    assert set_manifest["inputs"]["sf"]["relpath"] == "../sf"
+    renamed = chain_root.parent / "renamed"  # the original is gone: only relpaths can work
+    chain_root.rename(renamed)
+    try:
+        monkeypatch.chdir(tmp_path)  # and run from another directory
+        for method in ("dqn-embodied", "dqn-vae", "er"):
+            result = CliRunner().invoke(app, [*FINETUNE, "--method", method, "--set",
+                                              "elsewhere/copied-tree/set", "--out", method])
+            assert result.exit_code == 0, result.output
+        art = open_artifact(tmp_path / "er")
+        assert Path(art.inputs["dataset"]["path"]) == (moved / "dataset").resolve()
+        result = CliRunner().invoke(app, ["verify", str(moved / "set"), "--inputs"])
+        assert result.exit_code == 0, result.output
+        from rich.console import Console
+
+        from esc_cli.console import summary_table
+
+        wide = Console(width=400, record=True)
+        wide.print(summary_table(open_artifact(moved / "set")))
+        assert f"found at {moved / 'sf'}" in wide.export_text()
+    finally:
+        renamed.rename(chain_root)
+
+
+def test_without_the_dataset_only_er_refuses(chain_root, tmp_path, monkeypatch):
+    moved = moved_copy(chain_root, tmp_path)
+    shutil.rmtree(moved / "dataset")
+    renamed = chain_root.parent / "renamed"  # nor at the recorded absolute path
+    chain_root.rename(renamed)
+    try:
+        monkeypatch.chdir(tmp_path)
+        ok = CliRunner().invoke(app, [*FINETUNE, "--method", "dqn-embodied", "--set",
+                                      str(moved / "set"), "--out", "emb"])
+        assert ok.exit_code == 0, ok.output
+        assert "dqn-embodied does not need it (er does)" in ok.output
+        er = CliRunner().invoke(app, [*FINETUNE, "--method", "er", "--set",
+                                      str(moved / "set"), "--out", "er"])
+    finally:
+        renamed.rename(chain_root)
+    assert er.exit_code == 2 and "its dataset input" in er.output and "is not at" in er.output
+    assert len(er.output.strip().splitlines()) <= 3 and not (tmp_path / "er").exists()
