@@ -184,10 +184,11 @@ def test_a_set_whose_sf_or_vae_cannot_be_found_is_refused(tiny_set, tmp_path, lo
     shutil.copytree(tiny_set.path, moved)
     manifest = json.loads((moved / "manifest.json").read_text())
     manifest["inputs"][lost]["path"] = str(tmp_path / "gone")
+    manifest["inputs"][lost]["relpath"] = "../gone-too"
     (moved / "manifest.json").write_text(json.dumps(manifest))
     out = tmp_path / "d"
     assert_refused(invoke("--set", moved, "--task", "put-near", "--out", out),
-                   f"{tmp_path / 'gone'}: no such directory", out)
+                   f"its {lost} input", out)
 
 
 def test_a_set_whose_dataset_is_gone_still_diagnoses_without_the_pretrain_distance(
@@ -198,6 +199,7 @@ def test_a_set_whose_dataset_is_gone_still_diagnoses_without_the_pretrain_distan
     shutil.copytree(tiny_set.input_artifact("sf").path, sf_moved)
     sf_manifest = json.loads((sf_moved / "manifest.json").read_text())
     sf_manifest["inputs"]["dataset"]["path"] = str(tmp_path / "gone")
+    sf_manifest["inputs"]["dataset"]["relpath"] = "../gone-too"
     (sf_moved / "manifest.json").write_text(json.dumps(sf_manifest))
     manifest = json.loads((moved / "manifest.json").read_text())
     manifest["inputs"]["sf"]["path"] = str(sf_moved)

@@ -33,8 +33,9 @@ def chain(tiny_set, tmp_path) -> dict[str, Path]:
         shutil.copytree(originals[kind], copies[kind])
         manifest_path = copies[kind] / "manifest.json"
         manifest = json.loads(manifest_path.read_text())
-        for name, ref in manifest["inputs"].items():
-            ref["path"] = str(copies[name])  # paths are not part of the id
+        for name, ref in manifest["inputs"].items():  # paths are not part of the id
+            ref["path"] = str(copies[name])
+            ref["relpath"] = f"../{name}"
         manifest_path.write_text(json.dumps(manifest))
     return copies
 
