@@ -75,3 +75,26 @@ def rewrite_manifest(path, edit) -> None:
     edit(manifest)
     manifest["id"] = expected_id(manifest)
     (path / "manifest.json").write_text(json.dumps(manifest))
+
+
+@pytest.fixture
+def finetune_interrupt(monkeypatch):
+    """``.at(step)``: from then on a finetune run raises KeyboardInterrupt (as Ctrl-C would)
+    when it reaches ``step``; ``.off()`` lets runs go on again."""
+    from esc_cli import finetune as ft
+
+    plain_step = ft.Runner.env_step
+
+    class Interrupt:
+        def at(self, step: int) -> None:
+            def interrupted(runner, actions):
+                if runner.step == step:
+                    raise KeyboardInterrupt
+                plain_step(runner, actions)
+
+            monkeypatch.setattr(ft.Runner, "env_step", interrupted)
+
+        def off(self) -> None:
+            monkeypatch.setattr(ft.Runner, "env_step", plain_step)
+
+    return Interrupt()

@@ -355,19 +355,13 @@ def test_interrupt_leaves_nothing_that_looks_complete(tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("method", ["dqn", "dqn-embodied"])
-def test_resume_continues_an_interrupted_run_exactly(tmp_path, monkeypatch, tiny_set, method):
+def test_resume_continues_an_interrupted_run_exactly(tmp_path, tiny_set, method,
+                                                    finetune_interrupt):
     """Interrupted at step 500 of 600 (checkpoints after the evaluations at 200 and 400),
     then --resume: the same curves and bit-identical weights as a run never interrupted."""
     config = small(method, 2, steps=600)
     whole, _ = ft.finetune(config, tiny_set.path, out=tmp_path / "whole", quiet=True)
-    plain_step = ft.Runner.env_step
-
-    def interrupted_at_500(self, actions):
-        if self.step == 500:
-            raise KeyboardInterrupt
-        plain_step(self, actions)
-
-    monkeypatch.setattr(ft.Runner, "env_step", interrupted_at_500)
+    finetune_interrupt.at(500)
     out = tmp_path / "cut"
     with pytest.raises(KeyboardInterrupt):
         ft.finetune(config, tiny_set.path, out=out, quiet=True)
@@ -377,7 +371,7 @@ def test_resume_continues_an_interrupted_run_exactly(tmp_path, monkeypatch, tiny
                         "--out", str(tmp_path / "cli"))
         assert result.exit_code == 130 and "Traceback" not in result.output
         assert "with --resume goes on" in result.output.strip().splitlines()[-1]  # after the bar
-    monkeypatch.setattr(ft.Runner, "env_step", plain_step)
+    finetune_interrupt.off()
     resumed, skipped = ft.finetune(config, tiny_set.path, out=out, quiet=True, resume=True)
     assert not skipped and resumed.metrics["steps_resumed_from"] == 400
     assert (out / "curves.csv").read_text() == (whole.path / "curves.csv").read_text()

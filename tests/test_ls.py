@@ -111,21 +111,15 @@ def copied(smoke_pipeline, tmp_path):
     return copy
 
 
-def test_incomplete_stage_is_listed_with_its_resume_command(copied, monkeypatch):
+def test_incomplete_stage_is_listed_with_its_resume_command(copied, monkeypatch,
+                                                           finetune_interrupt):
     command = ["esc", "finetune", "--task", "put-near", "--method", "dqn-no-text",
                "--steps", "600", "--out", str(copied / "runs" / "cut")]
     monkeypatch.setenv(COMMAND_ENV, json.dumps(command))  # as the esc entry point sets it
     config = ft.FinetuneConfig(task="put-near", method="dqn-no-text", seeds=1, steps=600,
                                eval_every=200, eval_episodes=2,
                                hyper={"learning_starts": 50, "hidden": (8,), "batch_size": 8})
-    plain_step = ft.Runner.env_step
-
-    def interrupted_at_500(self, actions):
-        if self.step == 500:
-            raise KeyboardInterrupt
-        plain_step(self, actions)
-
-    monkeypatch.setattr(ft.Runner, "env_step", interrupted_at_500)
+    finetune_interrupt.at(500)
     with torch_threads(1), pytest.raises(KeyboardInterrupt):
         ft.finetune(config, out=copied / "runs" / "cut", quiet=True)
     assert (copied / "runs" / ".cut.partial").is_dir()

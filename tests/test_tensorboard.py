@@ -118,23 +118,16 @@ def test_finetune_logs_success_per_seed_return_epsilon_and_rate(tmp_path):
     assert returns and all(0 <= v <= 10.1 for v in returns)  # 0.1 for the key, 10 for success
 
 
-def test_resumed_run_logs_every_step_once(tmp_path, monkeypatch):
+def test_resumed_run_logs_every_step_once(tmp_path, finetune_interrupt):
     """Interrupted at step 500 (checkpoint at 400), resumed: the points the first attempt
     logged after step 400 are purged, so each step appears once, as in one whole run."""
-    plain_step = ft.Runner.env_step
-
-    def interrupted_at_500(self, actions):
-        if self.step == 500:
-            raise KeyboardInterrupt
-        plain_step(self, actions)
-
-    monkeypatch.setattr(ft.Runner, "env_step", interrupted_at_500)
+    finetune_interrupt.at(500)
     out = tmp_path / "run"
     with torch_threads(1), pytest.raises(KeyboardInterrupt):
         ft.finetune(run_config(), out=out, quiet=True)
     first = scalars(tmp_path / ".run.partial")
     assert [s for s, _ in first["train/epsilon"]] == [250, 500]  # 500: after the checkpoint
-    monkeypatch.setattr(ft.Runner, "env_step", plain_step)
+    finetune_interrupt.off()
     with torch_threads(1):
         resumed, _ = ft.finetune(run_config(), out=out, quiet=True, resume=True)
     assert len(event_files(resumed)) == 2  # one file per attempt
@@ -143,18 +136,11 @@ def test_resumed_run_logs_every_step_once(tmp_path, monkeypatch):
     assert [s for s, _ in logged["eval/success_rate_mean"]] == [200, 400, 600]
 
 
-def test_a_fresh_start_drops_an_abandoned_attempts_events(tmp_path, monkeypatch):
-    plain_step = ft.Runner.env_step
-
-    def interrupted_at_500(self, actions):
-        if self.step == 500:
-            raise KeyboardInterrupt
-        plain_step(self, actions)
-
-    monkeypatch.setattr(ft.Runner, "env_step", interrupted_at_500)
+def test_a_fresh_start_drops_an_abandoned_attempts_events(tmp_path, finetune_interrupt):
+    finetune_interrupt.at(500)
     with torch_threads(1), pytest.raises(KeyboardInterrupt):
         ft.finetune(run_config(), out=tmp_path / "run", quiet=True)
-    monkeypatch.setattr(ft.Runner, "env_step", plain_step)
+    finetune_interrupt.off()
     with torch_threads(1):
         again, _ = ft.finetune(run_config(), out=tmp_path / "run", quiet=True)  # no --resume
     assert len(event_files(again)) == 1
