@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 from rich.markup import escape
 
+from esc_cli import stopping
 from esc_cli.artifacts import EscError, abandon_open_writers, open_artifact, verify_inputs
 from esc_cli.console import console, pairs_table, report, summary_table, verify_table
 
@@ -57,8 +58,18 @@ Tensorboard = Annotated[bool, typer.Option(
     help="Write TensorBoard event files into the artifact's tensorboard/ directory.")]
 
 
+# how to go on after an interrupt, by command (the default: the same command again)
+RESUME_HINTS = {
+    "finetune": "the same command with --resume goes on from the last evaluation's checkpoint",
+    "train_vae": "the same command with --resume goes on from the last checkpoint",
+    "train_sf": "the same command with --resume goes on from the last checkpoint",
+}
+
+
 def user_errors(fn):
-    """Turn an EscError into one red line on stderr and exit code 2, no traceback."""
+    """Turn an EscError into one red line on stderr and exit code 2, no traceback; and an
+    interrupt (SIGINT, or SIGTERM from a job scheduler) into one line saying how to go on,
+    exit 130 or 143, the partial directory kept for resuming."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
@@ -70,6 +81,12 @@ def user_errors(fn):
             console.print(f"[red]error:[/red] {escape(str(err))}", highlight=False,
                           soft_wrap=True)
             raise typer.Exit(2) from None
+        except KeyboardInterrupt as err:
+            hint = RESUME_HINTS.get(fn.__name__, "the same command goes on where it stopped")
+            console.print(f"[yellow]interrupted ({stopping.signal_name(err)}):[/yellow] every "
+                          f"worker was stopped and nothing was written as complete; {hint}",
+                          highlight=False, soft_wrap=True)
+            raise typer.Exit(stopping.exit_code(err)) from None
 
     return wrapper
 
@@ -363,15 +380,8 @@ def finetune(
         eval_episodes=eval_episodes, seed=seed, room_size=room_size, boxes=boxes,
         max_episode_steps=max_episode_steps, hyper=overrides,
     )
-    try:
-        artifact, skipped = stage.finetune(config, set_, out=out, force=force, quiet=as_json,
-                                           threads=threads, resume=resume,
-                                           tensorboard=tensorboard)
-    except KeyboardInterrupt:
-        console.print("[yellow]interrupted:[/yellow] nothing was written as complete; the same "
-                      "command with --resume goes on from the last evaluation's checkpoint",
-                      highlight=False, soft_wrap=True)
-        raise typer.Exit(130) from None
+    artifact, skipped = stage.finetune(config, set_, out=out, force=force, quiet=as_json,
+                                       threads=threads, resume=resume, tensorboard=tensorboard)
     report(artifact, as_json, skipped)
 
 
@@ -532,4 +542,5 @@ def main() -> None:
 
     # recorded in partial directories, so esc ls can say how to resume (workers inherit it)
     os.environ[COMMAND_ENV] = json.dumps(["esc", *sys.argv[1:]])
+    stopping.install()  # SIGTERM, like Ctrl-C, stops every worker and keeps what resumes
     app()

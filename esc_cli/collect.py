@@ -23,6 +23,7 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec
 
+from esc_cli import stopping
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, dir_bytes
 from esc_cli.console import progress
 from esc_cli.domains import N_ACTIONS, N_DOMAINS, VIEW, DomainEnv, make_domains
@@ -100,6 +101,7 @@ def domain_samples(spec: dict, config: CollectConfig, block: int = BLOCK):
 
 
 def _worker(specs: list[dict], config: CollectConfig, tasks, results) -> None:
+    stopping.worker_defaults()  # the parent stops us with SIGTERM; Ctrl-C is the parent's
     while (d := tasks.get()) is not None:
         for start, block in domain_samples(specs[d], config):
             results.put((d, start, block))
@@ -235,8 +237,10 @@ def _run_pool(specs, config, todo, workers, write, done, partial, advance) -> No
             else:
                 write(d, start, block)
                 advance(len(block["action"]))
-    finally:
+    finally:  # also on SIGTERM / SIGINT (esc_cli.stopping): no worker outlives the stage
         for p in procs:
             if p.is_alive():
                 p.terminate()
             p.join()
+        results.cancel_join_thread()  # blocks left in the queue must not hold up the exit
+        tasks.cancel_join_thread()

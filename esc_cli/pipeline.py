@@ -14,6 +14,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from esc_cli import stopping
 from esc_cli.artifacts import Artifact, EscError
 from esc_cli.collect import CollectConfig, collect
 from esc_cli.console import console, progress
@@ -101,12 +102,33 @@ def _stage(name: str, run) -> Artifact:
     return artifact
 
 
+_UPDATES = None  # in a finetune worker process: the queue its progress goes to
+
+
+def _init_worker(updates) -> None:
+    global _UPDATES
+    stopping.worker_defaults()  # the parent stops us with SIGTERM; Ctrl-C is the parent's
+    _UPDATES = updates
+
+
 def _finetune_job(config: FinetuneConfig, set_path: Path, out: Path,
-                  updates, tensorboard: bool = True) -> tuple[Artifact, bool]:
-    """One method in a worker process; its progress goes to the ``updates`` queue."""
+                  tensorboard: bool = True) -> tuple[Artifact, bool]:
+    """One method in a worker process; its progress goes to the worker's queue."""
     return finetune(config, set_path=set_path, out=out, quiet=True, threads=1, resume=True,
-                    on_progress=lambda step, text: updates.put((config.method, step, text)),
+                    on_progress=lambda step, text: _UPDATES.put((config.method, step, text)),
                     tensorboard=tensorboard)
+
+
+def stop_pool(pool: ProcessPoolExecutor) -> None:
+    """End a pool's worker processes now (interrupt or failure): ``shutdown`` alone would
+    wait for every running job. A finetune killed here resumes from its last checkpoint."""
+    processes = list((pool._processes or {}).values())  # noqa: SLF001 - no public way in 3.11
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join()
 
 
 def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path, workers: int,
@@ -115,7 +137,8 @@ def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path,
 
     In parallel each method trains in its own process with one torch thread (the runs are
     the same numbers either way: each depends only on its config and seeds); their progress
-    comes back through a queue to one bar per method.
+    comes back through a queue to one bar per method. An interrupt (SIGINT, SIGTERM) ends
+    every worker; the same command resumes each run from its last checkpoint.
     """
     if workers <= 1:
         return [_stage(f"finetune {c.method}", lambda c=c: finetune(
@@ -125,31 +148,39 @@ def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path,
     start = time.perf_counter()
     runs: dict[str, Artifact] = {}
     context = multiprocessing.get_context("spawn")  # torch and fork do not mix
-    with context.Manager() as manager, ProcessPoolExecutor(
-        max_workers=min(workers, len(configs)), mp_context=context
-    ) as pool, progress(quiet) as bar:
-        updates = manager.Queue()
-        steps = {c.method: c.steps for c in configs}
-        bars = {c.method: bar.add_task(f"finetune {c.method}", total=c.steps, status="queued")
-                for c in configs}
-        jobs = {pool.submit(_finetune_job, c, set_path, runs_dir / c.method, updates,
-                            tensorboard): c.method for c in configs}
-        pending = set(jobs)
-        while pending:
-            finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-            while not updates.empty():
-                method, step, text = updates.get()
-                bar.update(bars[method], completed=step, status=text)
-            for job in finished:
-                artifact, skipped = job.result()
-                method = jobs[job]
-                runs[method] = artifact
-                what = "reused" if skipped else f"done at {time.perf_counter() - start:.1f} s"
-                bar.update(bars[method], completed=steps[method], status=what)
-                success = artifact.metrics.get("final_success_mean")
-                tail = f", final success {success:.2f}" if success is not None else ""
-                console.print(f"[green]finetune {method}[/green] {what}: {artifact.path} "
-                              f"({artifact.id[:12]}){tail}")
+    updates = context.Queue()
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(configs)), mp_context=context,
+                               initializer=_init_worker, initargs=(updates,))
+    try:
+        with progress(quiet) as bar:
+            steps = {c.method: c.steps for c in configs}
+            bars = {c.method: bar.add_task(f"finetune {c.method}", total=c.steps,
+                                           status="queued") for c in configs}
+            jobs = {pool.submit(_finetune_job, c, set_path, runs_dir / c.method,
+                                tensorboard): c.method for c in configs}
+            pending = set(jobs)
+            while pending:
+                finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                while not updates.empty():
+                    method, step, text = updates.get()
+                    bar.update(bars[method], completed=step, status=text)
+                for job in finished:
+                    artifact, skipped = job.result()
+                    method = jobs[job]
+                    runs[method] = artifact
+                    what = ("reused" if skipped
+                            else f"done at {time.perf_counter() - start:.1f} s")
+                    bar.update(bars[method], completed=steps[method], status=what)
+                    success = artifact.metrics.get("final_success_mean")
+                    tail = f", final success {success:.2f}" if success is not None else ""
+                    console.print(f"[green]finetune {method}[/green] {what}: {artifact.path} "
+                                  f"({artifact.id[:12]}){tail}")
+    except BaseException:
+        stop_pool(pool)
+        raise
+    finally:
+        pool.shutdown(wait=True)
+        updates.cancel_join_thread()
     return [runs[c.method] for c in configs]
 
 

@@ -1,0 +1,112 @@
+"""A real SIGTERM to a running `esc collect` and `esc pipeline`: no child process is left,
+the partial directory stays, and the same command finishes the job."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from esc_cli.artifacts import open_artifact, verify_one
+
+ESC = [sys.executable, "-m", "esc_cli"]
+
+
+def descendants(pid: int) -> set[int]:
+    """Every live process below ``pid`` (children, their children, ...), from /proc."""
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if fields[0] != "Z":  # a zombie is already dead
+                parents[int(entry.name)] = int(fields[1])
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {child for child, parent in parents.items() if parent in frontier}
+        found |= frontier
+    return found
+
+
+def alive(pids: set[int]) -> set[int]:
+    def running(pid: int) -> bool:
+        try:
+            return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[
+                0] != "Z"
+        except OSError:
+            return False
+
+    return {pid for pid in pids if running(pid)}
+
+
+def wait_for(condition, timeout: float, what: str):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if value := condition():
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def terminate_when(command: list[str], ready, timeout: float = 120) -> tuple[int, str, set]:
+    """Start ``command``, send SIGTERM to its main process once ``ready(pid)`` says so;
+    returns its exit code, stderr and the children it had at that moment."""
+    env = {**os.environ, "COLUMNS": "200"}
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
+    try:
+        children = wait_for(lambda: ready(proc.pid), timeout, "the workers to start")
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return proc.returncode, out + err, children
+
+
+def test_sigterm_to_collect_ends_its_workers_and_the_same_command_finishes(tmp_path):
+    out = tmp_path / "ds"
+    command = [*ESC, "collect", "--domains", "4", "--samples-per-domain", "40000",
+               "--episode-length", "50", "--workers", "2", "--out", str(out)]
+    partial = tmp_path / ".ds.partial"
+
+    def ready(pid):  # both workers up and writing
+        children = descendants(pid)
+        return children if len(children) >= 2 and (partial / "data.zarr").exists() else None
+
+    code, output, children = terminate_when(command, ready)
+    assert code == 143, output
+    assert "interrupted (SIGTERM)" in output and "Traceback" not in output
+    wait_for(lambda: not alive(children), 10, "the workers to end")
+    assert partial.is_dir() and not out.exists()  # resumable, nothing looks complete
+
+    done = subprocess.run(command, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert verify_one(out).ok
+
+
+def test_sigterm_to_pipeline_ends_its_finetune_workers_and_the_same_command_finishes(tmp_path):
+    out = tmp_path / "pipe"
+    command = [*ESC, "pipeline", "--scale", "smoke", "--workers", "2", "--no-tensorboard",
+               "--out", str(out)]
+    runs = out / "runs"
+
+    def ready(pid):  # the finetune workers are training (a run's partial directory exists)
+        started = runs.is_dir() and any(p.name.endswith(".partial") for p in runs.iterdir())
+        children = descendants(pid)
+        return children if started and len(children) >= 2 else None
+
+    code, output, children = terminate_when(command, ready, timeout=240)
+    assert code == 143, output
+    assert "interrupted (SIGTERM)" in output and "Traceback" not in output
+    wait_for(lambda: not alive(children), 10, "the finetune workers to end")
+    assert not (out / "report").exists()
+
+    done = subprocess.run(command, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert open_artifact(out / "report").kind == "report"
