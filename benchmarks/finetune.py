@@ -13,6 +13,10 @@ is N = 16 seeds in at most 4x the wall time of one. ``--put-near`` adds the defa
 ``esc finetune --task put-near --method dqn`` (text, MLP 2x256, batch 64, every 2nd step),
 and ``--set PATH`` the same for ``dqn-embodied`` on that set (its per-view projections
 cached and batched across seeds).
+``--precision`` instead times ``--precision fp32`` against ``bf16`` at the put-near defaults
+(dqn, and dqn-embodied with ``--set``), N seeds: env steps/s end to end, and one update
+(Q's forward, backward and Adam step on one batch) alone, with ``torch.autocast`` as a third
+column for the route the flag did not take.
 Evaluation is not timed (one 1-episode evaluation at the end, subtracted). Each timing is
 the best of ``--repeats`` runs (the machine is shared: the fastest run is the least
 disturbed one).
@@ -91,10 +95,11 @@ def plain_dqn(task: str, steps: int, train_frequency: int, seed: int = 0) -> flo
 
 
 def esc_run(task: str, method: str, seeds: int, steps: int, hyper: dict,
-            set_path: str | None = None) -> tuple[float, float]:
+            set_path: str | None = None, precision: str = "fp32") -> tuple[float, float]:
     """(wall seconds of training, env steps/s over all seeds) of esc finetune's loop."""
     config = ft.FinetuneConfig(task=task, method=method, seeds=seeds, steps=steps,
-                               eval_every=steps, eval_episodes=1, hyper=hyper)
+                               eval_every=steps, eval_episodes=1, hyper=hyper,
+                               precision=precision)
     runner = ft.Runner(config, resolve_task(task), ft.make_hyper(method, hyper),
                        ft.open_pretrained(method, set_path))
     _, metrics = ft.train(runner)
@@ -111,9 +116,50 @@ def main() -> None:
     parser.add_argument("--put-near", action="store_true")
     parser.add_argument("--set", default=None, help="a set artifact: also time dqn-embodied")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--precision", action="store_true",
+                        help="time fp32 against bf16 at the put-near defaults instead")
     args = parser.parse_args()
     with torch_threads(args.threads):
-        run_cases(args)
+        precision_cases(args) if args.precision else run_cases(args)
+
+
+def update_ms(method: str, seeds: int, precision: str, set_path: str | None,
+              autocast: bool = False, updates: int = 100) -> float:
+    """Milliseconds of one Agent.update on a fixed replay batch (best of 3 blocks)."""
+    config = ft.FinetuneConfig(task="put-near", method=method, seeds=seeds, steps=2000,
+                               eval_every=2000, eval_episodes=1, precision=precision)
+    runner = ft.Runner(config, resolve_task("put-near"), ft.make_hyper(method),
+                       ft.open_pretrained(method, set_path))
+    for t in range(1000):  # fill the replay with real transitions
+        runner.env_step(runner.act(t))
+        runner.step = t + 1
+    batch = runner.sample()
+    best = float("inf")
+    for _ in range(3):
+        start = time.perf_counter()
+        for _ in range(updates):
+            with torch.autocast("cpu", torch.bfloat16, enabled=autocast):
+                runner.agent.update(batch)
+        best = min(best, (time.perf_counter() - start) / updates * 1e3)
+    return best
+
+
+def precision_cases(args: argparse.Namespace) -> None:
+    methods = ["dqn"] + (["dqn-embodied"] if args.set else [])
+    for method in methods:
+        row = {"task": "put-near", "method": method, "seeds": args.seeds, "steps": args.steps,
+               "threads": args.threads}
+        for precision in ("fp32", "bf16"):
+            _, rate = min(esc_run("put-near", method, args.seeds, args.steps, {}, args.set,
+                                  precision) for _ in range(args.repeats))
+            row[f"{precision}_steps_per_s"] = round(rate, 1)
+            row[f"{precision}_update_ms"] = round(update_ms(method, args.seeds, precision,
+                                                            args.set), 2)
+        row["autocast_update_ms"] = round(update_ms(method, args.seeds, "fp32", args.set,
+                                                    autocast=True), 2)
+        row["end_to_end_ratio"] = round(row["bf16_steps_per_s"] / row["fp32_steps_per_s"], 2)
+        row["update_ratio"] = round(row["fp32_update_ms"] / row["bf16_update_ms"], 2)
+        print(json.dumps(row), flush=True)
 
 
 def run_cases(args: argparse.Namespace) -> None:

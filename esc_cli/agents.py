@@ -61,14 +61,15 @@ class Agent:
     """Q (and V_proj) over N seeds, plus how a batch of row ids becomes network inputs."""
 
     def __init__(self, method: str, hyper: DQNHyper, seeds: list[int], views: ViewTable,
-                 texts: TextTable | None, pretrained: Pretrained):
+                 texts: TextTable | None, pretrained: Pretrained, precision: str = "fp32"):
         self.method, self.hyper, self.views, self.texts = method, hyper, views, texts
         n = len(seeds)
         x_dim = VIEW * VIEW * 3
         if method == "dqn-vae":
             x_dim = int(views.values["phi"].shape[1])
         in_dim = x_dim + (TEXT_DIM if texts is not None else 0)
-        self.q = BatchedMLP(n, [in_dim, *hyper.hidden, N_ACTIONS], seeds)
+        # precision: the matmuls' (esc_cli.qnets); weights, Adam and targets stay float32
+        self.q = BatchedMLP(n, [in_dim, *hyper.hidden, N_ACTIONS], seeds, precision)
         self.q_target = copy.deepcopy(self.q)
         self.q_opt = torch.optim.Adam(self.q.parameters(), lr=hyper.learning_rate, fused=True)
         self.prototypes = None
@@ -76,7 +77,7 @@ class Agent:
             self.prototypes = pretrained.projection.prototypes  # (K, d)
             d = self.prototypes.shape[1]  # psi has the prototypes' size
             v_seeds = [s + 7_919_000 for s in seeds]  # a stream of its own per seed
-            self.v = BatchedMLP(n, [d, *hyper.v_hidden, 1], v_seeds)
+            self.v = BatchedMLP(n, [d, *hyper.v_hidden, 1], v_seeds, precision)
             self.v_target = copy.deepcopy(self.v)
             self.v_opt = torch.optim.Adam(self.v.parameters(), lr=hyper.v_learning_rate,
                                           fused=True)
@@ -106,8 +107,10 @@ class Agent:
 
     def sync_targets(self) -> None:
         self.q_target.load_state_dict(self.q.state_dict())
+        self.q_target.weights_changed()
         if self.method == "dqn-embodied":
             self.v_target.load_state_dict(self.v.state_dict())
+            self.v_target.weights_changed()
 
     def update(self, batch: dict) -> dict[str, float]:
         """One iteration: both targets from the target nets, then Q's step, then V_proj's."""
@@ -126,6 +129,7 @@ class Agent:
         self.q_opt.zero_grad()
         q_loss.backward()
         self.q_opt.step()
+        self.q.weights_changed()
         losses = {"q_loss": q_loss.item() / len(reward)}
         if self.method == "dqn-embodied":
             e = self.v_vectors()[batch["protos"]]  # (N, B, d): Pi(x, a), or psi(x, a)
@@ -133,6 +137,7 @@ class Agent:
             self.v_opt.zero_grad()
             v_loss.backward()
             self.v_opt.step()
+            self.v.weights_changed()
             losses["v_loss"] = v_loss.item() / len(reward)
         return losses
 
@@ -146,6 +151,9 @@ class Agent:
     def load_state(self, state: dict) -> None:
         for name, part_state in state.items():
             getattr(self, name).load_state_dict(part_state)
+        for name in state:
+            if name in ("q", "q_target", "v", "v_target"):
+                getattr(self, name).weights_changed()
 
     def weights(self) -> dict[str, torch.Tensor]:
         out = {f"q.{k}": v.detach().contiguous() for k, v in self.q.state_dict().items()}

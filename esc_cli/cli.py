@@ -358,6 +358,9 @@ def finetune(
     hp: Annotated[list[str] | None, typer.Option(
         help="Override a hyperparameter, NAME=VALUE (repeatable; see the README).")] = None,
     threads: Annotated[int, typer.Option(help="Torch threads (small nets: 1 is fastest).")] = 1,
+    precision: Annotated[str, typer.Option(
+        help="The networks' matmuls: fp32, or bf16 (weights, Adam and loss stay float32).")]
+    = "fp32",
     resume: Annotated[bool, typer.Option(
         help="Continue an interrupted run from its last evaluation's checkpoint.")] = False,
     tensorboard: Tensorboard = True,
@@ -378,7 +381,7 @@ def finetune(
     config = stage.FinetuneConfig(
         task=task, method=method, seeds=seeds, steps=steps, eval_every=eval_every,
         eval_episodes=eval_episodes, seed=seed, room_size=room_size, boxes=boxes,
-        max_episode_steps=max_episode_steps, hyper=overrides,
+        max_episode_steps=max_episode_steps, hyper=overrides, precision=precision,
     )
     artifact, skipped = stage.finetune(config, set_, out=out, force=force, quiet=as_json,
                                        threads=threads, resume=resume, tensorboard=tensorboard)

@@ -35,6 +35,7 @@ from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, input_paths, o
 from esc_cli.console import console, progress
 from esc_cli.domains import N_ACTIONS, VIEW
 from esc_cli.networks import torch_threads
+from esc_cli.qnets import PRECISIONS
 from esc_cli.tables import PretrainData, Replay, ViewTable, sf_projector
 from esc_cli.tasks import TaskEnv, TaskSpec, resolve_task
 from esc_cli.tblog import ScalarLog
@@ -151,10 +152,14 @@ class FinetuneConfig:
     boxes: int | None = None
     max_episode_steps: int | None = None
     hyper: dict = field(default_factory=dict)  # overrides of the method's defaults
+    precision: str = "fp32"  # the networks' matmuls: fp32, or bf16 (esc_cli.qnets)
 
     def validate(self) -> None:
         if self.method not in METHODS:
             raise EscError(f"--method {self.method}: unknown; known methods: {', '.join(METHODS)}")
+        if self.precision not in PRECISIONS:
+            raise EscError(f"--precision {self.precision}: unknown; choose one of "
+                           f"{', '.join(PRECISIONS)}")
         for name in ("seeds", "steps", "eval_every", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise EscError(f"--{name.replace('_', '-')} {getattr(self, name)}: "
@@ -250,7 +255,8 @@ class Runner:
             mission = self.envs[0].reset(seed=0)[1].rsplit(" and I have ", 1)[0]
             self.pretrain = PretrainData(pretrained.dataset, mission, self.texts)
         self.views.ids(np.zeros((1, VIEW, VIEW, 3), np.uint8))  # featurise once: sizes known
-        self.agent = Agent(method, hyper, self.seeds, self.views, self.texts, pretrained)
+        self.agent = Agent(method, hyper, self.seeds, self.views, self.texts, pretrained,
+                           config.precision)
         self.replay = Replay(n, min(hyper.buffer_size, config.steps))
         # each seed's own streams: exploration coins and random actions, replay sampling
         explore_rngs = [seed_rng(s, 1) for s in self.seeds]
@@ -419,6 +425,7 @@ def run_config(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper) -> dict:
         "steps": config.steps,
         "eval_every": config.eval_every,
         "eval_episodes": config.eval_episodes,
+        "precision": config.precision,
         "hyper": asdict(hyper),
     }
 
