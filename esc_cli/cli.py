@@ -15,6 +15,7 @@ from rich.markup import escape
 from esc_cli import stopping
 from esc_cli.artifacts import EscError, abandon_open_writers, open_artifact, verify_inputs
 from esc_cli.console import console, pairs_table, report, summary_table, verify_table
+from esc_cli.raybackend import check_backend, finetune_runs
 
 app = typer.Typer(
     help="esc: pre-train an embodied set on MiniGrid and reuse it to learn new tasks.",
@@ -46,6 +47,10 @@ RoomSize = Annotated[int | None, typer.Option(
 Boxes = Annotated[int | None, typer.Option(help="put-near: coloured boxes (default 1).")]
 MaxEpisodeSteps = Annotated[int | None, typer.Option(
     help="Built-in tasks: steps per episode (default 100).")]
+Backend = Annotated[str, typer.Option(
+    help="local (this machine's processes) or ray (Ray tasks: pip install -e '.[ray]').")]
+RayAddress = Annotated[str | None, typer.Option(
+    help="--backend ray: auto or HOST:PORT joins a cluster (default: a local Ray instance).")]
 VerifyInputs = Annotated[bool, typer.Option(
     "--verify-inputs",
     help="First re-hash every input artifact and its lineage (as esc verify --inputs).")]
@@ -201,6 +206,8 @@ def collect(
     episode_length: Annotated[int, typer.Option(help="Steps per episode before reset.")] = 100,
     seed: Annotated[int, typer.Option(help="Seed of the layouts, placements and policy.")] = 0,
     workers: Annotated[int, typer.Option(help="Worker processes (default: all cores).")] = 0,
+    backend: Backend = "local",
+    ray_address: RayAddress = None,
     out: Out = None,
     force: Force = False,
     as_json: Json = False,
@@ -215,7 +222,8 @@ def collect(
         seed=seed,
     )
     artifact, skipped = stage.collect(
-        config, workers=workers or os.cpu_count() or 1, out=out, force=force, quiet=as_json
+        config, workers=workers or os.cpu_count() or 1, out=out, force=force, quiet=as_json,
+        backend=backend, ray_address=ray_address,
     )
     report(artifact, as_json, skipped)
 
@@ -363,6 +371,10 @@ def finetune(
     = "fp32",
     resume: Annotated[bool, typer.Option(
         help="Continue an interrupted run from its last evaluation's checkpoint.")] = False,
+    backend: Backend = "local",
+    ray_address: RayAddress = None,
+    seeds_per_task: Annotated[int, typer.Option(
+        help="--backend ray: seeds trained side by side in one Ray task.")] = 16,
     tensorboard: Tensorboard = True,
     verify_inputs_: VerifyInputs = False,
     out: Out = None,
@@ -383,8 +395,15 @@ def finetune(
         eval_episodes=eval_episodes, seed=seed, room_size=room_size, boxes=boxes,
         max_episode_steps=max_episode_steps, hyper=overrides, precision=precision,
     )
-    artifact, skipped = stage.finetune(config, set_, out=out, force=force, quiet=as_json,
-                                       threads=threads, resume=resume, tensorboard=tensorboard)
+    check_backend(backend, seeds_per_task)
+    if backend == "ray":
+        config.validate()  # bad input is refused before Ray starts
+        (artifact, skipped), = finetune_runs([(config, set_, out)], seeds_per_task, resume,
+                                             ray_address, as_json, tensorboard, force)
+    else:
+        artifact, skipped = stage.finetune(config, set_, out=out, force=force, quiet=as_json,
+                                           threads=threads, resume=resume,
+                                           tensorboard=tensorboard)
     report(artifact, as_json, skipped)
 
 
@@ -531,13 +550,16 @@ def pipeline(
     workers: Annotated[int, typer.Option(help="Processes for collect, and finetune methods "
                                          "trained at once (0: all cores).")] = 0,
     device: Device = "cpu",
+    backend: Backend = "local",
+    ray_address: RayAddress = None,
     tensorboard: Tensorboard = True,
 ) -> None:
     """Run the whole chain, collect to eval, reusing finished stages."""
     from esc_cli import pipeline as stage
 
     stage.pipeline(scale, task=task, out=out, workers=workers or os.cpu_count() or 1,
-                   device=device, tensorboard=tensorboard)
+                   device=device, tensorboard=tensorboard, backend=backend,
+                   ray_address=ray_address)
 
 
 def main() -> None:

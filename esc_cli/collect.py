@@ -27,6 +27,7 @@ from esc_cli import stopping
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, dir_bytes
 from esc_cli.console import progress
 from esc_cli.domains import N_ACTIONS, N_DOMAINS, VIEW, DomainEnv, make_domains
+from esc_cli.raybackend import check_backend, collect_domains, import_ray
 
 BLOCK = 8192  # samples a worker sends at a time (~2.4 MB of views)
 CHUNK = 16384  # rows per zarr chunk
@@ -152,13 +153,22 @@ def collect(
     out: Path | None = None,
     force: bool = False,
     quiet: bool = False,
+    backend: str = "local",
+    ray_address: str | None = None,
 ) -> tuple[Artifact, bool]:
-    """Run the stage; returns the artifact and whether it already existed (skipped)."""
+    """Run the stage; returns the artifact and whether it already existed (skipped).
+
+    ``backend="ray"``: the domains are Ray tasks (:mod:`esc_cli.raybackend`), on the
+    cluster at ``ray_address`` or a local instance of ``workers`` CPUs; the same arrays.
+    """
     config.validate()
     if workers < 1:
         raise EscError(f"--workers {workers}: must be at least 1")
+    check_backend(backend)
+    if backend == "ray":
+        import_ray()  # before anything is written: one line naming the extra
     writer = ArtifactWriter("dataset", asdict(config), out=out, force=force,
-                            runtime={"workers": workers})
+                            runtime={"workers": workers, "backend": backend})
     existing = writer.existing()
     if existing is not None:
         return existing, True
@@ -182,7 +192,15 @@ def collect(
     t0 = time.perf_counter()
     with progress(quiet) as bar:
         task = bar.add_task("collect", total=len(todo) * S, status=f"{len(done)} domains resumed")
-        if workers == 1 or len(todo) <= 1:
+
+        def domain_done(d: int) -> None:
+            done.add(d)
+            _write_done(partial, done)
+
+        if backend == "ray":
+            collect_domains(specs, config, todo, store_path, domain_done,
+                            lambda n: bar.advance(task, n), ray_address, workers)
+        elif workers == 1 or len(todo) <= 1:
             for d in todo:
                 for start, block in domain_samples(specs[d], config):
                     write(d, start, block)

@@ -494,6 +494,13 @@ def write_curves(path: Path, rows: list[tuple]) -> None:
             writer.writerow([seed, step, f"{success:.6g}", f"{mean_return:.6g}"])
 
 
+def read_curves(path: Path) -> list[tuple]:
+    """A ``curves.csv`` back as rows (seed, step, success_rate, mean_return)."""
+    with path.open(newline="") as file:
+        return [(int(r["seed"]), int(r["step"]), float(r["success_rate"]),
+                 float(r["mean_return"])) for r in csv.DictReader(file)]
+
+
 def finetune(config: FinetuneConfig, set_path: Path | None = None, out: Path | None = None,
              force: bool = False, quiet: bool = False, threads: int = 1, resume: bool = False,
              on_progress=None, tensorboard: bool = True) -> tuple[Artifact, bool]:
@@ -512,20 +519,46 @@ def finetune(config: FinetuneConfig, set_path: Path | None = None, out: Path | N
 
     ``tensorboard``: write TensorBoard event files into the run (not part of its id).
     """
-    config.validate()
     if threads < 1:
         raise EscError(f"--threads {threads}: must be at least 1")
-    spec = resolve_task(config.task, config.room_size, config.boxes, config.max_episode_steps)
-    hyper = make_hyper(config.method, config.hyper)
-    pretrained = open_pretrained(config.method, set_path)
-    writer = ArtifactWriter("run", run_config(config, spec, hyper), inputs=pretrained.inputs,
-                            out=out, force=force, runtime={"device": "cpu", "threads": threads,
-                                                           "tensorboard": tensorboard})
+    spec, hyper, pretrained, writer = prepare_run(config, set_path, out, force,
+                                                  {"device": "cpu", "threads": threads,
+                                                   "tensorboard": tensorboard})
     if (existing := writer.existing()) is not None:
         return existing, True
     with torch_threads(threads):
         return _run(config, spec, hyper, pretrained, writer, quiet, resume, on_progress,
                     tensorboard)
+
+
+def prepare_run(config: FinetuneConfig, set_path: Path | None, out: Path | None, force: bool,
+                runtime: dict) -> tuple[TaskSpec, DQNHyper, Pretrained, ArtifactWriter]:
+    """Check the config, open the pre-trained inputs, and make the run's writer (its id)."""
+    config.validate()
+    spec = resolve_task(config.task, config.room_size, config.boxes, config.max_episode_steps)
+    hyper = make_hyper(config.method, config.hyper)
+    pretrained = open_pretrained(config.method, set_path)
+    writer = ArtifactWriter("run", run_config(config, spec, hyper), inputs=pretrained.inputs,
+                            out=out, force=force, runtime=runtime)
+    return spec, hyper, pretrained, writer
+
+
+def commit_run(writer: ArtifactWriter, rows: list[tuple], weights: dict[str, torch.Tensor],
+               seeds: list[int], metrics: dict) -> Artifact:
+    """Write ``curves.csv`` and ``model.safetensors`` into the partial directory, then the
+    manifest: the run is complete."""
+    partial, config = writer.partial, writer.config
+    write_curves(partial / "curves.csv", rows)
+    save_file(weights, str(partial / "model.safetensors"),
+              metadata={"seeds": ",".join(map(str, seeds)), "method": config["method"]})
+    final = {s: sr for s, step, sr, _ in rows if step == config["steps"]}
+    metrics["final_success_mean"] = round(float(np.mean(list(final.values()))), 6)
+    writer.metrics = metrics
+    writer.shapes = {"curves.csv": [len(rows), len(CURVE_COLUMNS)],
+                     **{k: list(v.shape) for k, v in weights.items()}}
+    writer.dtypes = {"curves.csv": "csv", **{k: str(v.dtype).removeprefix("torch.")
+                                             for k, v in weights.items()}}
+    return writer.commit()
 
 
 class RunLog:
@@ -602,20 +635,10 @@ def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pr
 
             rows, metrics = train(runner, on_eval, on_step, on_checkpoint=lambda: save_checkpoint(
                 checkpoint, runner.checkpoint()))
-        write_curves(partial / "curves.csv", rows)
         weights = runner.agent.weights()
-        save_file(weights, str(partial / "model.safetensors"),
-                  metadata={"seeds": ",".join(map(str, runner.seeds)), "method": config.method})
     except BaseException:
         if not checkpoint.is_file():
             writer.abandon()  # nothing worth resuming: leave nothing
         raise  # a checkpoint stays in the partial directory for --resume
     checkpoint.unlink(missing_ok=True)
-    final = {s: sr for s, step, sr, _ in rows if step == config.steps}
-    metrics["final_success_mean"] = round(float(np.mean(list(final.values()))), 6)
-    writer.metrics = metrics
-    writer.shapes = {"curves.csv": [len(rows), len(CURVE_COLUMNS)],
-                     **{k: list(v.shape) for k, v in weights.items()}}
-    writer.dtypes = {"curves.csv": "csv", **{k: str(v.dtype).removeprefix("torch.")
-                                             for k, v in weights.items()}}
-    return writer.commit(), False
+    return commit_run(writer, rows, weights, runner.seeds, metrics), False

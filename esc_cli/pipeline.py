@@ -20,6 +20,7 @@ from esc_cli.collect import CollectConfig, collect
 from esc_cli.console import console, progress
 from esc_cli.embodied_set import BuildSetConfig, build_set
 from esc_cli.finetune import METHODS, FinetuneConfig, finetune
+from esc_cli.raybackend import check_backend, finetune_runs, import_ray
 from esc_cli.report import EvalConfig, evaluate, read_summary, summary_markdown
 from esc_cli.sf import SFConfig, train_sf
 from esc_cli.vae import VAEConfig, train_vae
@@ -184,15 +185,37 @@ def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path,
     return [runs[c.method] for c in configs]
 
 
+def _finetune_ray(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path,
+                  ray_address: str | None, quiet: bool, tensorboard: bool) -> list[Artifact]:
+    """The five methods on Ray, every seed group of every method submitted at once."""
+    console.rule(f"[bold]finetune: {len(configs)} methods on Ray")
+    start = time.perf_counter()
+    results = finetune_runs([(c, set_path, runs_dir / c.method) for c in configs],
+                            resume=True, address=ray_address, quiet=quiet,
+                            tensorboard=tensorboard)
+    for config, (artifact, skipped) in zip(configs, results, strict=True):
+        what = "reused" if skipped else f"done at {time.perf_counter() - start:.1f} s"
+        console.print(f"[green]finetune {config.method}[/green] {what}: {artifact.path} "
+                      f"({artifact.id[:12]}), final success "
+                      f"{artifact.metrics.get('final_success_mean', float('nan')):.2f}")
+    return [artifact for artifact, _ in results]
+
+
 def pipeline(scale: str, task: str = "put-near", out: Path | None = None, workers: int = 1,
-             device: str = "cpu", quiet: bool = False, tensorboard: bool = True) -> Artifact:
+             device: str = "cpu", quiet: bool = False, tensorboard: bool = True,
+             backend: str = "local", ray_address: str | None = None) -> Artifact:
     """Run the whole chain at ``scale``; returns the report artifact.
 
     ``workers``: collect's processes, and how many finetune methods train at once;
-    ``tensorboard``: the training stages write TensorBoard event files.
+    ``tensorboard``: the training stages write TensorBoard event files;
+    ``backend="ray"``: collect's domains and the five methods' seed groups are Ray tasks,
+    all five methods' groups submitted together (the training stages run on the driver).
     """
     if scale not in SCALES:
         raise EscError(f"--scale {scale}: unknown; choose one of {', '.join(SCALES)}")
+    check_backend(backend)
+    if backend == "ray":
+        import_ray()
     s = SCALES[scale]
     root = Path(out) if out is not None else Path("artifacts") / f"pipeline-{scale}"
     task_options = s.task_options if task in ("goal", "pickup-grey-box", "put-near") else {}
@@ -200,7 +223,8 @@ def pipeline(scale: str, task: str = "put-near", out: Path | None = None, worker
         task_options = {k: v for k, v in task_options.items() if k != "boxes"}
 
     dataset = _stage("collect", lambda: collect(s.collect, workers=workers, out=root / "dataset",
-                                                quiet=quiet))
+                                                quiet=quiet, backend=backend,
+                                                ray_address=ray_address))
     vae = _stage("train-vae", lambda: train_vae(s.vae, dataset.path, out=root / "vae",
                                                 device=device, resume=True, quiet=quiet,
                                                 threads=1, tensorboard=tensorboard))
@@ -215,7 +239,12 @@ def pipeline(scale: str, task: str = "put-near", out: Path | None = None, worker
                        hyper=s.hyper, **task_options)
         for method in METHODS
     ]
-    runs = _finetune_all(configs, embodied_set.path, root / "runs", workers, quiet, tensorboard)
+    if backend == "ray":
+        runs = _finetune_ray(configs, embodied_set.path, root / "runs", ray_address, quiet,
+                             tensorboard)
+    else:
+        runs = _finetune_all(configs, embodied_set.path, root / "runs", workers, quiet,
+                             tensorboard)
     report = _stage("eval", lambda: evaluate(EvalConfig(), [r.path for r in runs],
                                              out=root / "report"))
     summary = read_summary(report)
