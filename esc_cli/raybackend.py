@@ -28,6 +28,7 @@ import os
 import shutil
 import socket
 import time
+import uuid
 from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
@@ -36,6 +37,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
+from esc_cli import stopping
 from esc_cli.artifacts import Artifact, EscError, open_artifact
 from esc_cli.console import progress
 
@@ -85,6 +87,7 @@ def ray_session(address: str | None = None, num_cpus: int | None = None):
                            " start one with `ray start --head`, or leave --ray-address out "
                            "for a local instance") from None
         started = True
+        stopping.reinstall()  # SIGTERM must still stop this command's tasks, then Ray
     try:
         yield ray
     finally:
@@ -230,7 +233,7 @@ def _group_name(first: int, count: int) -> str:
 
 
 def _train_group(config, set_path: str | None, out: str, key: str, board,
-                 tensorboard: bool) -> str:
+                 tensorboard: bool, session: str) -> str:
     """A Ray task: one group's seeds trained side by side, committed as a run at ``out``;
     a retry resumes from the group's last checkpoint."""
     from esc_cli.finetune import finetune
@@ -240,7 +243,7 @@ def _train_group(config, set_path: str | None, out: str, key: str, board,
     _need(Path(out).parent)
     with open(Path(out).parent / f"{Path(out).name}.{ATTEMPTS_FILE}", "a") as file:
         file.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
-                               "time": time.time()}) + "\n")
+                               "time": time.time(), "session": session}) + "\n")
     finetune(config, set_path=Path(set_path) if set_path else None, out=Path(out), quiet=True,
              threads=1, resume=True, tensorboard=tensorboard,
              on_progress=lambda step, _text: board.report.remote(key, step))
@@ -255,7 +258,7 @@ def attempts(group_out: Path) -> list[dict]:
 
 
 def merge_groups(writer, config, groups: list[Path], seconds: float, per_task: int,
-                 address: str | None) -> Artifact:
+                 address: str | None, session: str) -> Artifact:
     """One run artifact from the groups' runs: curves and stacked weights in seed order."""
     from esc_cli.finetune import commit_run, read_curves
 
@@ -267,7 +270,11 @@ def merge_groups(writer, config, groups: list[Path], seconds: float, per_task: i
         seeds += list(range(run.config["seed"], run.config["seed"] + run.config["seeds"]))
     weights = {name: torch.cat([part[name] for part in parts]).contiguous() for name in parts[0]}
     env_steps = sum(run.metrics.get("env_steps", 0) for run in runs)
-    retries = {path.name: max(0, len(attempts(path)) - 1) for path in groups}
+    # retries: Ray's, after a worker died, in this command; attempts: all, earlier commands'
+    # (a driver stopped and resumed with --resume) included
+    tries = {path.name: attempts(path) for path in groups}
+    retries = {name: max(0, sum(a.get("session") == session for a in found) - 1)
+               for name, found in tries.items()}
     weight = np.array([run.config["seeds"] for run in runs], dtype=float)
     losses = {k: round(float(np.average([run.metrics[k] for run in runs], weights=weight)), 6)
               for k in runs[0].metrics if k.startswith("final_") and k != "final_success_mean"
@@ -284,6 +291,7 @@ def merge_groups(writer, config, groups: list[Path], seconds: float, per_task: i
     }
     writer.runtime |= {"backend": "ray", "ray_address": address or "local",
                        "seeds_per_task": per_task, "retries": retries,
+                       "attempts": {name: len(found) for name, found in tries.items()},
                        "groups": [path.name for path in groups]}
     partial = writer.partial
     board = partial / "tensorboard"
@@ -321,6 +329,7 @@ def finetune_runs(jobs: list[tuple], seeds_per_task: int = 16, resume: bool = Fa
         board = ray.remote(num_cpus=0)(ProgressBoard).remote()
         task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(_train_group)
         refs, groups, bars, totals = {}, {}, {}, {}
+        session = uuid.uuid4().hex  # tells this command's attempts from an earlier one's
         start = time.perf_counter()
         for index, config, set_path, writer in prepared:
             can_resume = resume and writer.resumable() and not writer.force
@@ -336,7 +345,8 @@ def finetune_runs(jobs: list[tuple], seeds_per_task: int = 16, resume: bool = Fa
                 totals[key] = count
                 sub = replace(config, seed=first, seeds=count)
                 path = str(Path(set_path).resolve()) if set_path is not None else None
-                refs[task.remote(sub, path, str(out), key, board, tensorboard)] = (index, key)
+                refs[task.remote(sub, path, str(out), key, board, tensorboard,
+                                 session)] = (index, key)
             bars[index] = bar.add_task(f"finetune {config.method}", total=config.steps,
                                        status=f"0/{len(groups[index])} groups")
         done = {index: 0 for index, *_ in prepared}
@@ -360,5 +370,5 @@ def finetune_runs(jobs: list[tuple], seeds_per_task: int = 16, resume: bool = Fa
         seconds = time.perf_counter() - start
         for index, config, _set_path, writer in prepared:
             results[index] = (merge_groups(writer, config, groups[index], seconds,
-                                           seeds_per_task, address), False)
+                                           seeds_per_task, address, session), False)
     return [results[i] for i in range(len(jobs))]

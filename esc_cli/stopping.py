@@ -24,17 +24,34 @@ class Stopped(KeyboardInterrupt):
         self.signum = signum
 
 
+_RECEIVED: int | None = None  # the signal that stopped this process, if one did
+
+
 def _raise(signum, frame) -> None:
+    global _RECEIVED
+    _RECEIVED = signum
     # a second signal must not cut the cleanup the first one started short
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, signal.SIG_IGN)
     raise Stopped(signum)
 
 
+_INSTALLED = False
+
+
 def install() -> None:
     """In the main process: SIGTERM and SIGINT raise :class:`Stopped`."""
+    global _INSTALLED
     signal.signal(signal.SIGTERM, _raise)
     signal.signal(signal.SIGINT, _raise)
+    _INSTALLED = True
+
+
+def reinstall() -> None:
+    """Take the signals back after a library put its own handlers in (``ray.init`` installs
+    one that logs SIGTERM and exits 1, skipping every cleanup)."""
+    if _INSTALLED:
+        install()
 
 
 def worker_defaults() -> None:
@@ -43,10 +60,17 @@ def worker_defaults() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+def _signum(err: BaseException) -> int:
+    # a library may turn our Stopped into a plain KeyboardInterrupt (Ray's ray.wait does)
+    if isinstance(err, Stopped):
+        return err.signum
+    return _RECEIVED if _RECEIVED is not None else signal.SIGINT
+
+
 def exit_code(err: BaseException) -> int:
     """The shell's convention, 128 + the signal: 143 for SIGTERM, 130 for SIGINT."""
-    return 128 + (err.signum if isinstance(err, Stopped) else signal.SIGINT)
+    return 128 + _signum(err)
 
 
 def signal_name(err: BaseException) -> str:
-    return signal.Signals(err.signum).name if isinstance(err, Stopped) else "SIGINT"
+    return signal.Signals(_signum(err)).name
