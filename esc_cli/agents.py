@@ -21,7 +21,8 @@ from esc_cli.tables import ViewTable
 from esc_cli.text import TEXT_DIM, TextTable
 
 if TYPE_CHECKING:
-    from esc_cli.finetune import DQNHyper, Pretrained
+    from esc_cli.finetune import Pretrained
+    from esc_cli.hyper import DQNHyper
 
 
 # -- targets (Algorithm 2 and DQN) -----------------------------------------------------------

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import csv
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -34,8 +34,21 @@ from esc_cli.agents import Agent
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, input_paths, open_artifact
 from esc_cli.console import console, progress
 from esc_cli.domains import N_ACTIONS, VIEW
+from esc_cli.hyper import (  # noqa: F401 - re-exported: ft.make_hyper, ft.DQNHyper, ...
+    HYPER,
+    V_INPUTS,
+    DQNHyper,
+    DQNNoTextHyper,
+    DQNVAEHyper,
+    EmbodiedHyper,
+    ERHyper,
+    epsilon,
+    linear_schedule,
+    make_hyper,
+)
 from esc_cli.networks import torch_threads
 from esc_cli.qnets import PRECISIONS
+from esc_cli.runlog import RunLog
 from esc_cli.tables import PretrainData, Replay, ViewTable, sf_projector
 from esc_cli.tasks import TaskEnv, TaskSpec, resolve_task
 from esc_cli.tblog import ScalarLog
@@ -46,97 +59,6 @@ METHODS = ("dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text")
 NEEDS_SET = ("dqn-embodied", "er", "dqn-vae")
 CURVE_COLUMNS = ("seed", "step", "success_rate", "mean_return")
 CHECKPOINT = "checkpoint.pt"
-LOG_EVERY = 250  # env steps (per seed) between TensorBoard points of the training curves
-
-
-# -- hyperparameters: one dataclass per method ----------------------------------------------
-@dataclass(frozen=True)
-class DQNHyper:
-    """``dqn``: DQN on [x, z] (DESIGN.md's measured setup: MLP 2x256, Adam 2.5e-4, ...)."""
-
-    hidden: tuple[int, ...] = (256, 256)
-    learning_rate: float = 2.5e-4
-    gamma: float = 0.99
-    buffer_size: int = 100_000
-    batch_size: int = 64
-    train_frequency: int = 2  # one update every 2 env steps
-    target_network_frequency: int = 1000  # env steps between hard target copies
-    start_e: float = 1.0
-    end_e: float = 0.05
-    exploration_fraction: float = 0.4  # of --steps (60k of 150k), epsilon decays linearly
-    learning_starts: int = 1000
-
-
-@dataclass(frozen=True)
-class DQNNoTextHyper(DQNHyper):
-    """``dqn-no-text``: the same DQN on x alone."""
-
-
-@dataclass(frozen=True)
-class ERHyper(DQNHyper):
-    """``er``: DQN sampling uniformly from its own transitions plus the whole dataset."""
-
-
-@dataclass(frozen=True)
-class DQNVAEHyper(DQNHyper):
-    """``dqn-vae``: DQN on [phi_VAE(x), z], the VAE frozen."""
-
-
-@dataclass(frozen=True)
-class EmbodiedHyper(DQNHyper):
-    """``dqn-embodied``: Q(x, z) plus V_proj(e) on the nearest prototype e = Pi(x, a)."""
-
-    v_hidden: tuple[int, ...] = (256, 256)
-    v_learning_rate: float = 2.5e-4
-    # ablations (ours, not the paper's); the defaults are Algorithm 2 exactly
-    v_input: str = "prototype"  # V_proj's input: Pi(x, a) (prototype) or psi(x, a) itself
-    q_target_mix: float = 1.0  # beta: Q bootstraps beta * V_proj + (1 - beta) * max Q
-
-
-V_INPUTS = ("prototype", "psi")
-HYPER = {"dqn-embodied": EmbodiedHyper, "dqn": DQNHyper, "er": ERHyper,
-         "dqn-vae": DQNVAEHyper, "dqn-no-text": DQNNoTextHyper}
-
-
-def make_hyper(method: str, overrides: dict | None = None):
-    """The method's hyperparameters with ``overrides`` (name -> value or string) applied."""
-    cls = HYPER[method]
-    hyper = cls()
-    for name, value in (overrides or {}).items():
-        known = {f.name: f for f in fields(cls)}
-        if name not in known:
-            raise EscError(f"--hp {name}: not a hyperparameter of {method}; "
-                           f"known: {', '.join(known)}")
-        default = getattr(hyper, name)
-        try:
-            if isinstance(default, tuple):
-                parsed = tuple(int(v) for v in str(value).split(",")) if isinstance(
-                    value, str) else tuple(value)
-            else:
-                parsed = type(default)(value)
-        except ValueError:
-            raise EscError(f"--hp {name}={value}: expected a {type(default).__name__}") from None
-        hyper = replace(hyper, **{name: parsed})
-    _check_hyper(hyper)
-    return hyper
-
-
-def _check_hyper(h: DQNHyper) -> None:
-    for name in ("buffer_size", "batch_size", "train_frequency", "target_network_frequency"):
-        if getattr(h, name) < 1:
-            raise EscError(f"--hp {name}={getattr(h, name)}: must be at least 1")
-    if h.learning_starts < 0 or not 0 <= h.gamma <= 1 or h.learning_rate <= 0:
-        raise EscError("--hp: learning_starts >= 0, 0 <= gamma <= 1 and learning_rate > 0")
-    if not 0 < h.exploration_fraction <= 1:
-        raise EscError(f"--hp exploration_fraction={h.exploration_fraction}: must be in (0, 1]")
-    if any(w < 1 for w in h.hidden + getattr(h, "v_hidden", ())):
-        raise EscError("--hp hidden sizes must be at least 1")
-    if isinstance(h, EmbodiedHyper):
-        if h.v_input not in V_INPUTS:
-            raise EscError(f"--hp v_input={h.v_input}: must be one of {', '.join(V_INPUTS)}")
-        if not 0.0 <= h.q_target_mix <= 1.0:
-            raise EscError(f"--hp q_target_mix={h.q_target_mix}: must be in [0, 1] (1 is "
-                           "Algorithm 2, 0 is DQN's target)")
 
 
 @dataclass(frozen=True)
@@ -171,11 +93,6 @@ class FinetuneConfig:
 def eval_steps(steps: int, every: int) -> list[int]:
     """Steps after which the greedy policy is evaluated: every ``every`` and the last one."""
     return sorted({*range(every, steps + 1, every), steps})
-
-
-def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:
-    slope = (end_e - start_e) / duration
-    return max(slope * t + start_e, end_e)
 
 
 # -- pre-trained pieces --------------------------------------------------------------------
@@ -430,12 +347,6 @@ def run_config(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper) -> dict:
     }
 
 
-def epsilon(hyper: DQNHyper, steps: int, t: int) -> float:
-    """The exploration rate at global step ``t`` of a run of ``steps``."""
-    return linear_schedule(hyper.start_e, hyper.end_e,
-                           max(1, int(hyper.exploration_fraction * steps)), t)
-
-
 def train(runner: Runner, on_eval=None, on_step=None, on_checkpoint=None
           ) -> tuple[list[tuple], dict]:
     """The CleanRL-style loop over all seeds at once, from ``runner.step`` on; returns the
@@ -559,42 +470,6 @@ def commit_run(writer: ArtifactWriter, rows: list[tuple], weights: dict[str, tor
     writer.dtypes = {"curves.csv": "csv", **{k: str(v.dtype).removeprefix("torch.")
                                              for k, v in weights.items()}}
     return writer.commit()
-
-
-class RunLog:
-    """finetune's TensorBoard scalars: every LOG_EVERY steps the losses, epsilon, env steps/s
-    (all seeds, evaluations left out) and the mean return of the training episodes that ended
-    since; at each evaluation the greedy success rate of every seed and their mean, and the
-    mean evaluation return."""
-
-    def __init__(self, runner: Runner, log: ScalarLog):
-        self.runner, self.log = runner, log
-        self.last = (runner.step, time.perf_counter(), runner.eval_seconds)
-
-    def on_eval(self, step: int, success: np.ndarray, returns: np.ndarray) -> None:
-        values = {f"eval/success_rate/seed_{s}": v
-                  for s, v in zip(self.runner.seeds, success, strict=True)}
-        values["eval/success_rate_mean"] = float(np.mean(success))
-        values["eval/mean_return"] = float(np.mean(returns))
-        self.log.scalars(step, values)
-
-    def on_step(self, step: int, losses: dict) -> None:
-        if step % LOG_EVERY and step != self.runner.config.steps:
-            return
-        runner = self.runner
-        last_step, last_time, last_eval = self.last
-        now = time.perf_counter()
-        seconds = now - last_time - (runner.eval_seconds - last_eval)
-        ended, runner.ended_returns = runner.ended_returns, []
-        self.log.scalars(step, {
-            **{f"loss/{k}": v for k, v in losses.items()},
-            "train/epsilon": epsilon(runner.hyper, runner.config.steps, step - 1),
-            "train/env_steps_per_s": ((step - last_step) * len(runner.seeds) / seconds
-                                      if seconds > 0 else None),
-            "train/episodic_return": float(np.mean(ended)) if ended else None,
-            "train/episodes_ended": len(ended),
-        })
-        self.last = (step, now, runner.eval_seconds)
 
 
 def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pretrained,

@@ -1,0 +1,112 @@
+"""finetune's hyperparameters: one dataclass per method (``--hp NAME=VALUE`` overrides).
+
+The defaults are DESIGN.md's measured DQN setup; ``dqn-embodied`` adds V_proj's network and
+two ablations of ours (``v_input``, ``q_target_mix``) whose defaults are Algorithm 2 exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+from esc_cli.artifacts import EscError
+
+
+# -- hyperparameters: one dataclass per method ----------------------------------------------
+@dataclass(frozen=True)
+class DQNHyper:
+    """``dqn``: DQN on [x, z] (DESIGN.md's measured setup: MLP 2x256, Adam 2.5e-4, ...)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    learning_rate: float = 2.5e-4
+    gamma: float = 0.99
+    buffer_size: int = 100_000
+    batch_size: int = 64
+    train_frequency: int = 2  # one update every 2 env steps
+    target_network_frequency: int = 1000  # env steps between hard target copies
+    start_e: float = 1.0
+    end_e: float = 0.05
+    exploration_fraction: float = 0.4  # of --steps (60k of 150k), epsilon decays linearly
+    learning_starts: int = 1000
+
+
+@dataclass(frozen=True)
+class DQNNoTextHyper(DQNHyper):
+    """``dqn-no-text``: the same DQN on x alone."""
+
+
+@dataclass(frozen=True)
+class ERHyper(DQNHyper):
+    """``er``: DQN sampling uniformly from its own transitions plus the whole dataset."""
+
+
+@dataclass(frozen=True)
+class DQNVAEHyper(DQNHyper):
+    """``dqn-vae``: DQN on [phi_VAE(x), z], the VAE frozen."""
+
+
+@dataclass(frozen=True)
+class EmbodiedHyper(DQNHyper):
+    """``dqn-embodied``: Q(x, z) plus V_proj(e) on the nearest prototype e = Pi(x, a)."""
+
+    v_hidden: tuple[int, ...] = (256, 256)
+    v_learning_rate: float = 2.5e-4
+    # ablations (ours, not the paper's); the defaults are Algorithm 2 exactly
+    v_input: str = "prototype"  # V_proj's input: Pi(x, a) (prototype) or psi(x, a) itself
+    q_target_mix: float = 1.0  # beta: Q bootstraps beta * V_proj + (1 - beta) * max Q
+
+
+V_INPUTS = ("prototype", "psi")
+HYPER = {"dqn-embodied": EmbodiedHyper, "dqn": DQNHyper, "er": ERHyper,
+         "dqn-vae": DQNVAEHyper, "dqn-no-text": DQNNoTextHyper}
+
+
+def make_hyper(method: str, overrides: dict | None = None):
+    """The method's hyperparameters with ``overrides`` (name -> value or string) applied."""
+    cls = HYPER[method]
+    hyper = cls()
+    for name, value in (overrides or {}).items():
+        known = {f.name: f for f in fields(cls)}
+        if name not in known:
+            raise EscError(f"--hp {name}: not a hyperparameter of {method}; "
+                           f"known: {', '.join(known)}")
+        default = getattr(hyper, name)
+        try:
+            if isinstance(default, tuple):
+                parsed = tuple(int(v) for v in str(value).split(",")) if isinstance(
+                    value, str) else tuple(value)
+            else:
+                parsed = type(default)(value)
+        except ValueError:
+            raise EscError(f"--hp {name}={value}: expected a {type(default).__name__}") from None
+        hyper = replace(hyper, **{name: parsed})
+    _check_hyper(hyper)
+    return hyper
+
+
+def _check_hyper(h: DQNHyper) -> None:
+    for name in ("buffer_size", "batch_size", "train_frequency", "target_network_frequency"):
+        if getattr(h, name) < 1:
+            raise EscError(f"--hp {name}={getattr(h, name)}: must be at least 1")
+    if h.learning_starts < 0 or not 0 <= h.gamma <= 1 or h.learning_rate <= 0:
+        raise EscError("--hp: learning_starts >= 0, 0 <= gamma <= 1 and learning_rate > 0")
+    if not 0 < h.exploration_fraction <= 1:
+        raise EscError(f"--hp exploration_fraction={h.exploration_fraction}: must be in (0, 1]")
+    if any(w < 1 for w in h.hidden + getattr(h, "v_hidden", ())):
+        raise EscError("--hp hidden sizes must be at least 1")
+    if isinstance(h, EmbodiedHyper):
+        if h.v_input not in V_INPUTS:
+            raise EscError(f"--hp v_input={h.v_input}: must be one of {', '.join(V_INPUTS)}")
+        if not 0.0 <= h.q_target_mix <= 1.0:
+            raise EscError(f"--hp q_target_mix={h.q_target_mix}: must be in [0, 1] (1 is "
+                           "Algorithm 2, 0 is DQN's target)")
+
+
+def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:
+    slope = (end_e - start_e) / duration
+    return max(slope * t + start_e, end_e)
+
+
+def epsilon(hyper: DQNHyper, steps: int, t: int) -> float:
+    """The exploration rate at global step ``t`` of a run of ``steps``."""
+    return linear_schedule(hyper.start_e, hyper.end_e,
+                           max(1, int(hyper.exploration_fraction * steps)), t)
