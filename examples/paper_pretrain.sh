@@ -15,7 +15,7 @@ timed() {  # timed NAME command...
 }
 timed collect esc collect --domains 150 --samples-per-domain 1000000 --episode-length 100 \
   --workers 2 --out $P/dataset
-timed train-vae esc train-vae --dataset $P/dataset --steps 100000 --out $P/vae
-timed train-sf esc train-sf --dataset $P/dataset --vae $P/vae --steps 100000 --out $P/sf
+timed train-vae esc train-vae --dataset $P/dataset --steps 100000 --resume --out $P/vae
+timed train-sf esc train-sf --dataset $P/dataset --vae $P/vae --steps 100000 --resume --out $P/sf
 timed build-set esc build-set --dataset $P/dataset --sf $P/sf --k 10000 --out $P/set
 du -sh $P/*

@@ -159,3 +159,10 @@ def test_a_killed_worker_is_retried_from_its_checkpoint(tmp_path, local_ray, loc
     same_run(run, local_run)  # resumed from the checkpoint: the curves of a run never killed
     assert run.manifest["runtime"]["retries"] == {"seeds-0-1": 1, "seeds-2-3": 0}
     assert run.metrics["retries"] == 1
+
+
+def test_a_worker_that_cannot_see_a_path_names_it(tmp_path):
+    """What a group or domain task checks first: --out and the inputs on a shared filesystem."""
+    missing = tmp_path / "not-shared" / "set"
+    with pytest.raises(raybackend.EscError, match="not-shared/set: not visible on worker"):
+        raybackend._need(missing)
