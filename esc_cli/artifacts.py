@@ -141,8 +141,12 @@ class Artifact:
         candidates = input_paths(self.path, ref)
         if not candidates:
             where = " or ".join(str(p) for p in lineage_paths(self.path, ref))
+            how = (f"put it back, or rebuild {self.path.name}" if kind != "dataset" else
+                   "put it back there, or collect it again: collect is deterministic, so the "
+                   "same esc collect command brings the same id back (pretrained/README.md "
+                   "names the commands of the shipped pieces)")
             raise EscError(f"{self.path}: its {kind} input ({ref['id'][:12]}) is not at {where}; "
-                           f"put it back, or rebuild {self.path.name}")
+                           f"{how}")
         found = None
         for path in candidates:
             found = open_artifact(path, kind=kind)
@@ -160,7 +164,8 @@ def lineage_paths(artifact_path: Path, ref: dict) -> list[Path]:
     paths = []
     if ref.get("relpath"):
         paths.append(Path(os.path.normpath(Path(artifact_path).absolute() / ref["relpath"])))
-    paths.append(Path(ref["path"]))
+    if ref.get("path"):  # shipped pieces (pretrained/) record no machine's absolute path
+        paths.append(Path(ref["path"]))
     return list(dict.fromkeys(paths))
 
 
