@@ -77,6 +77,9 @@ def ray_session(address: str | None = None, num_cpus: int | None = None):
             quiet = {"log_to_driver": False, "logging_level": logging.WARNING,
                      "runtime_env": {"env_vars": env}}
             if address is None:
+                # Ray starts workers at nice 15; here they are the command's compute, so they
+                # run at its priority, as --backend local's processes do
+                os.environ.setdefault("RAY_worker_niceness", "0")
                 ray.init(num_cpus=num_cpus, include_dashboard=False, **quiet)
             else:
                 ray.init(address=address, **quiet)

@@ -89,6 +89,7 @@ def test_without_the_extra_backend_ray_names_it(tmp_path, monkeypatch):
 # -- on a real local Ray instance ------------------------------------------------------------
 @pytest.fixture(scope="module")
 def local_ray():
+    os.environ.setdefault("RAY_worker_niceness", "0")  # as raybackend starts one
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
              runtime_env={"env_vars": {"HF_HUB_OFFLINE": "1"}})
     yield ray
