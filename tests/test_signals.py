@@ -1,5 +1,6 @@
-"""A real SIGTERM to a running `esc collect` and `esc pipeline`: no child process is left,
-the partial directory stays, and the same command finishes the job."""
+"""A real SIGTERM to a running `esc collect`, `esc pipeline` and `esc finetune --backend ray`:
+no child process is left (Ray's included), the partial directory stays, and the same
+command (finetune: with --resume) finishes the job."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import pytest
 
 from esc_cli.artifacts import open_artifact, verify_one
 
@@ -110,3 +113,27 @@ def test_sigterm_to_pipeline_ends_its_finetune_workers_and_the_same_command_fini
     done = subprocess.run(command, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert open_artifact(out / "report").kind == "report"
+
+
+def test_sigterm_to_a_ray_finetune_ends_its_tasks_and_ray_and_resume_finishes(tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "run"
+    command = [*ESC, "finetune", "--task", "put-near", "--method", "dqn", "--seeds", "2",
+               "--steps", "3000", "--eval-every", "500", "--eval-episodes", "1",
+               "--hp", "learning_starts=50", "--hp", "hidden=16,16", "--hp", "batch_size=8",
+               "--no-tensorboard", "--backend", "ray", "--seeds-per-task", "1",
+               "--out", str(out)]
+    checkpoint = tmp_path / ".run.partial" / "groups" / ".seeds-0-0.partial" / "checkpoint.pt"
+
+    def ready(pid):  # a group is training: its first checkpoint is written
+        return descendants(pid) if checkpoint.is_file() else None
+
+    code, output, children = terminate_when(command, ready)
+    assert code == 143, output
+    assert "interrupted (SIGTERM)" in output and "--resume" in output
+    wait_for(lambda: not alive(children), 20, "Ray's processes to end")
+    assert not out.exists()
+
+    done = subprocess.run([*command, "--resume"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert open_artifact(out).metrics["retries"] == 0
