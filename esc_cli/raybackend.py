@@ -327,7 +327,6 @@ def finetune_runs(jobs: list[tuple], seeds_per_task: int = 16, resume: bool = Fa
             prepared.append((index, config, set_path, writer))
     if not prepared:
         return [results[i] for i in range(len(jobs))]
-    import_ray()
     with ray_session(address, num_cpus=workers) as ray, progress(quiet) as bar:
         board = ray.remote(num_cpus=0)(ProgressBoard).remote()
         task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(_train_group)
