@@ -2,7 +2,9 @@
 
 Each run artifact (made by ``esc finetune``) holds ``curves.csv``: one row per seed per
 evaluation (``seed, step, success_rate, mean_return``). Runs are grouped by their method;
-two different run artifacts of one method are pooled (their seeds are joined) when they
+a run of one of our ablations (a non-default ``ABLATIONS`` hyperparameter) is its own
+group, labelled ``method[name=value]``, so it is compared with Algorithm 2 like a
+baseline. Two different run artifacts of one group are pooled (their seeds are joined) when they
 are the same experiment on different seeds. For every method the seeds form a matrix
 ``success (seeds, evals)``; its mean over seeds is the curve. :mod:`esc_cli.stats` gives
 the 95% bootstrap intervals over seeds (SciPy, BCa where defined) of the curve, the final
@@ -36,6 +38,9 @@ CURVE_COLUMNS = ("method", "step", "mean", "ci_low", "ci_high", "seeds")
 FILES = ("curves.png", "profiles.png", "curves.csv", "summary.json", "summary.md")
 # Run config keys that define the task: runs must agree on every one of them that is present
 # (the task's name, or its resolved spec as a dict, and the task's size options).
+# Hyperparameters of our ablations (esc_cli.hyper): a run that sets one away from its
+# default is labelled apart from the method itself.
+ABLATIONS = {"v_input": "prototype", "q_target_mix": 1.0}
 TASK_KEYS = ("task", "task_params", "size", "room_size", "boxes", "max_steps",
              "max_episode_steps")
 
@@ -131,9 +136,20 @@ def task_description(config: dict) -> str:
     return " ".join([task_name(config), *options])
 
 
-def method_sort_key(method: str) -> tuple[int, str]:
+def run_label(config: dict) -> str:
+    """The run's group: its method, plus ``[name=value]`` for each ablation set away from
+    its default (for example ``dqn-embodied[v_input=psi]``)."""
+    hyper = config.get("hyper") or {}
+    changed = [f"{k}={hyper[k]}" for k, default in ABLATIONS.items()
+               if k in hyper and hyper[k] != default]
+    return config["method"] + (f"[{','.join(changed)}]" if changed else "")
+
+
+def method_sort_key(label: str) -> tuple[int, str]:
+    """Table order: METHOD_ORDER, each method's ablation variants right after it."""
+    method = label.split("[", 1)[0]
     rank = METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER)
-    return rank, method
+    return rank, label
 
 
 def load_runs(paths: list[Path]) -> tuple[str, dict[str, MethodCurves]]:
@@ -164,7 +180,7 @@ def load_runs(paths: list[Path]) -> tuple[str, dict[str, MethodCurves]]:
     methods: dict[str, MethodCurves] = {}
     for run in sorted(runs, key=lambda r: r.id):  # pooled seeds in an order that is fixed
         seeds, steps, success = read_run_curves(run)
-        method = run.config["method"]
+        method = run_label(run.config)
         if method not in methods:
             methods[method] = MethodCurves(method, [run], seeds, steps, success)
             continue

@@ -251,6 +251,28 @@ def test_runs_of_one_method_on_disjoint_seeds_are_pooled(tmp_path):
     assert sorted(open_artifact(out).inputs) == ["run:dqn:0", "run:dqn:1"]
 
 
+def test_ablation_runs_are_their_own_group_compared_with_algorithm_2(tmp_path, runs):
+    root = tmp_path / "runs"
+    psi = make_run(root, "dqn-embodied", [[0, 0, 0, 0]] * 4, name="psi",
+                   extra_config={"hyper": {"v_input": "psi", "q_target_mix": 1.0}})
+    mix = make_run(root, "dqn-embodied", [[1, 1, 1, 1]] * 4, name="mix",
+                   extra_config={"hyper": {"v_input": "prototype", "q_target_mix": 0.5}})
+    out = tmp_path / "r"
+    result = invoke_eval("--runs", runs["dqn-embodied"].path, psi.path, mix.path,
+                         runs["dqn"].path, "--out", out)
+    assert result.exit_code == 0, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert list(summary["methods"]) == ["dqn-embodied", "dqn-embodied[q_target_mix=0.5]",
+                                        "dqn-embodied[v_input=psi]", "dqn"]
+    verdicts = stage.comparisons(summary)  # Algorithm 2 (final .75, 4 equal seeds) against each
+    assert verdicts["dqn-embodied[v_input=psi]"] == "too few seeds"  # 4 < min_seeds 10
+    summary["min_seeds"] = 4
+    verdicts = stage.comparisons(summary)
+    assert verdicts["dqn-embodied[v_input=psi]"] == "ahead"
+    assert verdicts["dqn-embodied[q_target_mix=0.5]"] == "behind"
+    assert stage.run_label({"method": "dqn", "hyper": {"gamma": 0.9}}) == "dqn"
+
+
 # -- bad inputs: one line, exit 2, nothing written -----------------------------------------
 def assert_refused(result, message, tmp_path, out):
     assert result.exit_code == 2, result.output
