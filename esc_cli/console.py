@@ -16,7 +16,7 @@ from rich.progress import (
 )
 from rich.table import Table
 
-from esc_cli.artifacts import Artifact, input_paths
+from esc_cli.artifacts import Artifact, input_paths, lineage_paths
 
 console = Console(stderr=True)
 
@@ -54,7 +54,8 @@ def summary_table(artifact: Artifact, title: str | None = None) -> Table:
     table.add_row("id", manifest["id"])
     for name, ref in manifest.get("inputs", {}).items():
         found = input_paths(artifact.path, ref)
-        where = f"found at {found[0]}" if found else f"not found (made from {ref['path']})"
+        looked = " or ".join(map(str, lineage_paths(artifact.path, ref))) or "no path recorded"
+        where = f"found at {found[0]}" if found else f"not found (looked at {looked})"
         table.add_row(f"input {name}", f"{ref['id'][:12]}  {where}")
     for key, value in manifest.get("config", {}).items():
         table.add_row(f"config.{key}", _fmt(value))

@@ -9,11 +9,12 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from esc_cli import console
 from esc_cli.artifacts import open_artifact, verify_one
 from esc_cli.cli import app
 
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
-SHIPPED = ["small"]  # the scales whose vae, sf and set are in the repository
+SHIPPED = ["small", "paper"]  # the scales whose vae, sf and set are in the repository
 
 
 def invoke(*args):
@@ -77,3 +78,17 @@ def test_a_damaged_shipped_sf_is_one_line_naming_the_file(tmp_path, scale, damag
     assert "model.safetensors" in result.output and "Traceback" not in result.output
     assert len(result.output.strip().splitlines()) == 1
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("scale", SHIPPED)
+def test_info_shows_where_each_shipped_input_came_from(tmp_path, scale, monkeypatch):
+    moved = tmp_path / "pretrained" / scale
+    shutil.copytree(PRETRAINED / scale, moved)
+    monkeypatch.setattr(console.console, "width", 400)  # one table row a line
+    result = invoke("info", moved / "set")
+    assert result.exit_code == 0, result.output
+    lines = {line.split("│")[1].strip(): line for line in result.output.splitlines()
+             if line.count("│") >= 3}
+    assert f"found at {moved / 'sf'}" in lines["input sf"]
+    assert f"found at {moved / 'vae'}" in lines["input vae"]
+    assert f"not found (looked at {moved / 'dataset'})" in lines["input dataset"]
