@@ -29,6 +29,7 @@ import numpy as np
 
 from esc_cli import stats
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
+from esc_cli.claims import claims_markdown, paper_claims
 
 METHOD = "dqn-embodied"  # the method the sentences compare against each baseline
 METHOD_ORDER = ["dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text"]  # table and plot order
@@ -381,6 +382,10 @@ def summary_markdown(summary: dict) -> str:
         ends = ", ".join(f"{m} {s['final_step']:,}" for m, s in summary["methods"].items())
         lines += [f"Note: the methods end at different steps ({ends}).", ""]
     lines += [f"- {sentence}" for sentence in comparison_sentences(summary)]
+    claims = claims_markdown(summary.get("claims", {}))
+    if claims:
+        lines += ["", "The paper's claims about its comparison, each by the same rule "
+                  "(esc_cli/claims.py):", "", *claims]
     return "\n".join(lines) + "\n"
 
 
@@ -399,6 +404,19 @@ def write_curves_csv(path: Path, methods: dict[str, MethodCurves]) -> int:
     return rows
 
 
+def colour_of(methods: dict) -> dict[str, tuple]:
+    """Each label's line colour: the five methods keep theirs in every plot; ablation
+    variants and other methods take the next unused colours in table order."""
+    from matplotlib import colormaps
+
+    palette = colormaps["tab10"].colors
+    colours, spare = {}, iter(palette[len(METHOD_ORDER):] * 4)
+    for label in methods:
+        colours[label] = (palette[METHOD_ORDER.index(label)] if label in METHOD_ORDER
+                          else next(spare))
+    return colours
+
+
 def plot_curves(path: Path, task: str, methods: dict[str, MethodCurves], threshold: float) -> None:
     """curves.png: mean success against steps per method, its bootstrap interval as a band."""
     import matplotlib
@@ -407,11 +425,9 @@ def plot_curves(path: Path, task: str, methods: dict[str, MethodCurves], thresho
     import matplotlib.pyplot as plt
     from matplotlib.ticker import EngFormatter
 
-    colours = plt.get_cmap("tab10").colors
     fig, ax = plt.subplots(figsize=(8, 5.5), dpi=120, layout="constrained")
     for method, curves in methods.items():
-        rank = method_sort_key(method)[0]
-        colour = colours[rank % len(colours)] if rank < len(METHOD_ORDER) else None
+        colour = colour_of(methods)[method]
         st = curves.stats
         marker = "o" if len(curves.steps) <= 30 else None  # dots only where they can be told apart
         (line,) = ax.plot(curves.steps, st["mean"], marker=marker, markersize=3,
@@ -446,11 +462,9 @@ def plot_profiles(path: Path, task: str, methods: dict[str, MethodCurves]) -> No
     import matplotlib.pyplot as plt
 
     taus = np.linspace(0.0, 1.0, 201)
-    colours = plt.get_cmap("tab10").colors
     fig, ax = plt.subplots(figsize=(7, 5), dpi=120, layout="constrained")
     for method, curves in methods.items():
-        rank = method_sort_key(method)[0]
-        colour = colours[rank % len(colours)] if rank < len(METHOD_ORDER) else None
+        colour = colour_of(methods)[method]
         ax.step(taus, stats.performance_profile(curves.success[:, -1], taus), where="post",
                 linewidth=2.2 if method == METHOD else 1.5, color=colour,
                 label=f"{method} ({len(curves.seeds)} seeds)")
@@ -509,6 +523,10 @@ def evaluate(
         "methods": method_summaries,
     }
     summary["comparisons"] = comparisons(summary)
+    summary["claims"] = paper_claims(
+        {m: c.success[:, -1] for m, c in methods.items()}, method_summaries,
+        config.bootstrap_samples, lambda name: method_rng(config.seed, name), compare,
+        config.min_seeds)
     partial = writer.begin()
     rows = write_curves_csv(partial / "curves.csv", methods)
     plot_curves(partial / "curves.png", task, methods, config.threshold)

@@ -273,6 +273,43 @@ def test_ablation_runs_are_their_own_group_compared_with_algorithm_2(tmp_path, r
     assert stage.run_label({"method": "dqn", "hyper": {"gamma": 0.9}}) == "dqn"
 
 
+def test_the_papers_claims_are_judged_by_evals_rule(tmp_path):
+    root = tmp_path / "runs"
+    finals = {"dqn-embodied": 1.0, "dqn": 0.75, "er": 0.5, "dqn-vae": 0.0, "dqn-no-text": 0.75}
+    paths = [make_run(root, m, [[0, 0, 0, final]] * 10).path for m, final in finals.items()]
+    psi = make_run(root, "dqn-embodied", [[0, 0, 0, 0]] * 10, name="psi",
+                   extra_config={"hyper": {"v_input": "psi"}})  # a variant takes no part
+    out = tmp_path / "r"
+    result = invoke_eval("--runs", *paths, psi.path, "--out", out)
+    assert result.exit_code == 0, result.output
+    claims = json.loads((out / "summary.json").read_text())["claims"]
+    assert {c: v["verdict"] for c, v in claims.items()} == {
+        "dqn-no-text fails": "not distinguishable",  # 0.75 against dqn's 0.75
+        "er worse than dqn": "holds",
+        "dqn-vae worst": "holds",
+        "dqn-embodied best": "holds",  # above every baseline, the psi variant not counted
+    }
+    assert sorted(claims["dqn-vae worst"]["pairs"]) == ["dqn", "dqn-embodied", "dqn-no-text",
+                                                        "er"]
+    md = (out / "summary.md").read_text()
+    assert "| er worse than dqn | holds | er behind dqn (P = 0.00 [0.00, 0.00]) |" in md
+    # the fixture's dqn-no-text has one seed: claims that need it get no verdict
+    only_two = make_run(root, "dqn-no-text", [[0, 0, 0, 0]], name="one", first_seed=50)
+    out2 = tmp_path / "r2"
+    assert invoke_eval("--runs", *paths[:4], only_two.path, "--out", out2).exit_code == 0
+    claims = json.loads((out2 / "summary.json").read_text())["claims"]
+    assert claims["dqn-no-text fails"]["verdict"] == "too few seeds"
+    assert claims["er worse than dqn"]["verdict"] == "holds"
+
+
+def test_a_claim_does_not_hold_when_one_comparison_goes_the_other_way():
+    from esc_cli.claims import judge
+    assert judge(["ahead", "ahead"], "ahead") == "holds"
+    assert judge(["ahead", "not distinguishable"], "ahead") == "not distinguishable"
+    assert judge(["ahead", "behind", "not distinguishable"], "ahead") == "does not hold"
+    assert judge(["behind", "too few seeds"], "behind") == "too few seeds"
+
+
 # -- bad inputs: one line, exit 2, nothing written -----------------------------------------
 def assert_refused(result, message, tmp_path, out):
     assert result.exit_code == 2, result.output
