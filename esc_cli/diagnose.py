@@ -103,6 +103,7 @@ class Replay:
     state_index: dict  # (view row, text) -> state id
     views: ViewTable  # distinct views with psi (V, 6, d) and Pi (V, 6) per view
     episodes: int
+    successes: int  # episodes the uniform-random policy ended with the task's success
 
     @property
     def n_states(self) -> int:
@@ -120,12 +121,14 @@ def collect_replay(spec: TaskSpec, episodes: int, seed: int, views: ViewTable,
     rng = seed_rng(seed, 1)
     obs, next_obs, texts, next_texts = [], [], [], []
     actions, rewards, terminals = [], [], []
+    successes = 0
     for episode in range(episodes):
         view, text = env.reset(seed=episode_seed(seed, 2, episode))
         done = False
         while not done:
             action = int(rng.integers(N_ACTIONS))
-            view2, text2, reward, term, trunc, _ = env.step(action)
+            view2, text2, reward, term, trunc, info = env.step(action)
+            successes += bool(info["success"])
             obs.append(view)
             texts.append(text)
             actions.append(action)
@@ -148,7 +151,7 @@ def collect_replay(spec: TaskSpec, episodes: int, seed: int, views: ViewTable,
     return Replay(state=inverse[:t], action=np.array(actions, np.int64),
                   reward=np.array(rewards, np.float64), next_state=inverse[t:],
                   terminated=np.array(terminals, np.float64), state_view=rows[first],
-                  state_index=index, views=views, episodes=episodes)
+                  state_index=index, views=views, episodes=episodes, successes=successes)
 
 
 # -- tabular iterations --------------------------------------------------------------------
@@ -358,6 +361,7 @@ MD_ROWS = (
     ("offline_success_q", "tabular Q-learning (no V_proj)"),
     ("offline_success_random_groups", "V_proj over random groups"),
     ("offline_success_identity", "V_proj over one group per pair"),
+    ("random_policy_success", "the uniform-random policy (the replay's episodes)"),
 )
 
 
@@ -437,6 +441,7 @@ def _diagnose(config: DiagnoseConfig, spec: TaskSpec, set_art: Artifact, sf_art:
         seconds["replay"] = time.perf_counter() - t0
         bar.update(task, status=f"{len(replay.state):,} transitions, {len(views):,} views")
         metrics = coverage(replay, projection.prototypes)
+        metrics["random_policy_success"] = replay.successes / replay.episodes
         metrics["distance_median_pretrain"] = pretrain_distance(
             set_art, sf_net, projection, config.pretrain_samples)
         seconds["coverage"] = time.perf_counter() - t0 - seconds["replay"]

@@ -25,7 +25,8 @@ SMALL = {"episodes": 20, "replay_episodes": 40, "max_episode_steps": 30}
 METRICS = ("pairs", "views", "prototypes_hit", "k", "pairs_per_prototype_median",
            "pairs_per_prototype_max", "distance_median_task", "distance_median_pretrain",
            "value_r2_prototype", "value_r2_pair", "offline_success_embodied",
-           "offline_success_q", "offline_success_random_groups", "offline_success_identity")
+           "offline_success_q", "offline_success_random_groups", "offline_success_identity",
+           "random_policy_success")
 
 
 @pytest.fixture(autouse=True)
@@ -90,6 +91,16 @@ def replay_views(set_art, cfg: dg.DiagnoseConfig):
     return dg.collect_replay(spec, cfg.replay_episodes, cfg.seed, views)
 
 
+def test_random_policy_success_counts_the_replays_successful_episodes(tiny_set, tmp_path):
+    cfg = config(replay_episodes=60, max_episode_steps=100)
+    replay = replay_views(tiny_set, cfg)
+    # put-near pays 10.0 only for the drop that succeeds (and ends the episode)
+    assert replay.successes == int((replay.reward == 10.0).sum()) > 0
+    diagnosis, _ = dg.diagnose(cfg, tiny_set.path, out=tmp_path / "d", quiet=True)
+    expected = replay.successes / 60
+    assert diagnosis.metrics["random_policy_success"] == pytest.approx(expected, abs=1e-6)
+
+
 def write_set(like, prototypes: torch.Tensor, out):
     """A set artifact with these prototypes, made from the same sf, vae and dataset."""
     inputs = {k: like.input_artifact(k) for k in ("dataset", "sf", "vae")}
@@ -133,7 +144,7 @@ def chain_replay() -> dg.Replay:
     s2 = np.array([1, 0, 2, 1])
     term = np.array([0.0, 0.0, 1.0, 0.0])
     return dg.Replay(s, a, r, s2, term, state_view=np.arange(3), state_index={},
-                     views=ViewTable(), episodes=1)
+                     views=ViewTable(), episodes=1, successes=1)
 
 
 def test_tabular_q_learning_and_algorithm2_with_one_group_per_pair_by_hand():
