@@ -30,6 +30,8 @@ CLAIMS = {
     "dqn-embodied best": ("dqn-embodied", "ahead", None),
 }
 OPPOSITE = {"ahead": "behind", "behind": "ahead"}
+PHRASE = {"ahead": "ahead of", "behind": "behind", "not distinguishable": "not distinguishable from",
+          "too few seeds": "(too few seeds) against"}
 
 
 def judge(verdicts: list[str], direction: str) -> str:
@@ -74,7 +76,7 @@ def claims_markdown(claims: dict[str, dict]) -> list[str]:
         return []
     rows = ["| the paper's claim | verdict | comparisons (by eval's rule) |", "|---|---|---|"]
     for claim, c in claims.items():
-        parts = [f"{c['method']} {v['verdict']} {other} (P = "
+        parts = [f"{c['method']} {PHRASE[v['verdict']]} {other} (P = "
                  f"{v['prob_improvement']['value']:.2f} [{v['prob_improvement']['ci_low']:.2f}"
                  f", {v['prob_improvement']['ci_high']:.2f}])"
                  for other, v in c["pairs"].items()]
