@@ -30,7 +30,8 @@ CLAIMS = {
     "dqn-embodied best": ("dqn-embodied", "ahead", None),
 }
 OPPOSITE = {"ahead": "behind", "behind": "ahead"}
-PHRASE = {"ahead": "ahead of", "behind": "behind", "not distinguishable": "not distinguishable from",
+PHRASE = {"ahead": "ahead of", "behind": "behind",
+          "not distinguishable": "not distinguishable from",
           "too few seeds": "(too few seeds) against"}
 
 
