@@ -30,6 +30,7 @@ import numpy as np
 from esc_cli import stats
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
 from esc_cli.claims import claims_markdown, paper_claims
+from esc_cli.hyper import EmbodiedHyper
 
 METHOD = "dqn-embodied"  # the method the sentences compare against each baseline
 METHOD_ORDER = ["dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text"]  # table and plot order
@@ -37,11 +38,11 @@ CONFIDENCE = stats.CONFIDENCE  # two-sided bootstrap intervals
 RUN_COLUMNS = ("seed", "step", "success_rate", "mean_return")
 CURVE_COLUMNS = ("method", "step", "mean", "ci_low", "ci_high", "seeds")
 FILES = ("curves.png", "profiles.png", "curves.csv", "summary.json", "summary.md")
+# Hyperparameters of our ablations, with their defaults (Algorithm 2): a run that sets one
+# away from its default is labelled apart from the method itself.
+ABLATIONS = {name: getattr(EmbodiedHyper(), name) for name in ("v_input", "q_target_mix")}
 # Run config keys that define the task: runs must agree on every one of them that is present
 # (the task's name, or its resolved spec as a dict, and the task's size options).
-# Hyperparameters of our ablations (esc_cli.hyper): a run that sets one away from its
-# default is labelled apart from the method itself.
-ABLATIONS = {"v_input": "prototype", "q_target_mix": 1.0}
 TASK_KEYS = ("task", "task_params", "size", "room_size", "boxes", "max_steps",
              "max_episode_steps")
 
@@ -426,8 +427,9 @@ def plot_curves(path: Path, task: str, methods: dict[str, MethodCurves], thresho
     from matplotlib.ticker import EngFormatter
 
     fig, ax = plt.subplots(figsize=(8, 5.5), dpi=120, layout="constrained")
+    colours = colour_of(methods)
     for method, curves in methods.items():
-        colour = colour_of(methods)[method]
+        colour = colours[method]
         st = curves.stats
         marker = "o" if len(curves.steps) <= 30 else None  # dots only where they can be told apart
         (line,) = ax.plot(curves.steps, st["mean"], marker=marker, markersize=3,
@@ -463,8 +465,9 @@ def plot_profiles(path: Path, task: str, methods: dict[str, MethodCurves]) -> No
 
     taus = np.linspace(0.0, 1.0, 201)
     fig, ax = plt.subplots(figsize=(7, 5), dpi=120, layout="constrained")
+    colours = colour_of(methods)
     for method, curves in methods.items():
-        colour = colour_of(methods)[method]
+        colour = colours[method]
         ax.step(taus, stats.performance_profile(curves.success[:, -1], taus), where="post",
                 linewidth=2.2 if method == METHOD else 1.5, color=colour,
                 label=f"{method} ({len(curves.seeds)} seeds)")
