@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import shutil
+import time
 import uuid
 from pathlib import Path
 
@@ -38,9 +39,12 @@ class ScalarLog:
             # purge_step: the points after the checkpoint go (the resumed run logs them again)
             purge = resume_step + 1 if resume_step else None
             # the file name holds the second it was opened: an attempt resumed within the same
-            # second would otherwise reopen (and overwrite) the interrupted attempt's file
+            # second would otherwise reopen (and overwrite) the interrupted attempt's file. The
+            # suffix starts with the nanosecond, so that names sort in the order the attempts
+            # were made (TensorBoard reads them in name order; the purge needs that order)
+            suffix = f".{time.time_ns():020d}.{uuid.uuid4().hex[:8]}"
             self.writer = SummaryWriter(str(log_dir), purge_step=purge, flush_secs=FLUSH_SECS,
-                                        filename_suffix=f".{uuid.uuid4().hex[:8]}")
+                                        filename_suffix=suffix)
 
     @property
     def enabled(self) -> bool:
