@@ -359,6 +359,8 @@ def finetune(
     eval_every: Annotated[int, typer.Option(help="Env steps between greedy evaluations.")] = (
         10_000),
     eval_episodes: Annotated[int, typer.Option(help="Episodes per evaluation and seed.")] = 50,
+    eval_epsilon: Annotated[float, typer.Option(
+        help="The evaluation policy's epsilon (0: greedy, DESIGN.md's protocol).")] = 0.0,
     seed: Annotated[int, typer.Option(help="First seed: runs use seed ... seed+seeds-1.")] = 0,
     room_size: RoomSize = None,
     boxes: Boxes = None,
@@ -394,6 +396,7 @@ def finetune(
         task=task, method=method, seeds=seeds, steps=steps, eval_every=eval_every,
         eval_episodes=eval_episodes, seed=seed, room_size=room_size, boxes=boxes,
         max_episode_steps=max_episode_steps, hyper=overrides, precision=precision,
+        eval_epsilon=eval_epsilon,
     )
     check_backend(backend, seeds_per_task)
     if backend == "ray":

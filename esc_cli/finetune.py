@@ -22,6 +22,7 @@ After each evaluation the whole run state is checkpointed (:meth:`Runner.checkpo
 from __future__ import annotations
 
 import csv
+import math
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -75,6 +76,8 @@ class FinetuneConfig:
     max_episode_steps: int | None = None
     hyper: dict = field(default_factory=dict)  # overrides of the method's defaults
     precision: str = "fp32"  # the networks' matmuls: fp32, or bf16 (esc_cli.qnets)
+    # the evaluation policy's epsilon: 0 is DESIGN.md's greedy evaluation
+    eval_epsilon: float = 0.0
 
     def validate(self) -> None:
         if self.method not in METHODS:
@@ -88,6 +91,9 @@ class FinetuneConfig:
                                "must be at least 1")
         if self.seed < 0:
             raise EscError(f"--seed {self.seed}: must be 0 or more")
+        if not (math.isfinite(self.eval_epsilon) and 0.0 <= self.eval_epsilon <= 1.0):
+            raise EscError(f"--eval-epsilon {self.eval_epsilon}: must be a probability in "
+                           "0..1 (0: greedy)")
 
 
 def eval_steps(steps: int, every: int) -> list[int]:
@@ -305,8 +311,10 @@ class Runner:
 
     @torch.no_grad()
     def evaluate(self, round_: int) -> tuple[np.ndarray, np.ndarray]:
-        """Greedy success rate and mean return (N,) over each seed's K fresh episodes."""
-        n, k = len(self.seeds), self.config.eval_episodes
+        """Success rate and mean return (N,) over each seed's K fresh episodes, greedy (or
+        epsilon-greedy with ``eval_epsilon``, from each seed's own stream for the round)."""
+        n, k, eps = len(self.seeds), self.config.eval_episodes, self.config.eval_epsilon
+        explore = [np.random.default_rng([s, 5, round_]) for s in self.seeds]  # if eps > 0
         obs = np.zeros((n, k, VIEW, VIEW, 3), np.uint8)
         texts = [[""] * k for _ in range(n)]
         for i, s in enumerate(self.seeds):
@@ -319,6 +327,10 @@ class Runner:
             obs_ids = torch.from_numpy(self.views.ids(obs.reshape(-1, VIEW, VIEW, 3))).view(n, k)
             text_ids = torch.from_numpy(self._text_ids(sum(texts, []))).view(n, k)
             greedy = self.agent.q(self.agent.inputs(None, obs_ids, text_ids)).argmax(-1).numpy()
+            if eps > 0:  # (N, K): every episode draws at every step, ended or not
+                coin = np.stack([r.random(k) for r in explore])
+                random_action = np.stack([r.integers(0, N_ACTIONS, k) for r in explore])
+                greedy = np.where(coin < eps, random_action, greedy)
             for i, j in zip(*np.nonzero(active), strict=True):
                 view, text, reward, term, trunc, info = self.eval_envs[i][j].step(
                     int(greedy[i, j]))
@@ -344,6 +356,8 @@ def run_config(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper) -> dict:
         "eval_episodes": config.eval_episodes,
         "precision": config.precision,
         "hyper": asdict(hyper),
+        # absent means 0 (greedy), so the runs made before the option keep their ids
+        **({"eval_epsilon": config.eval_epsilon} if config.eval_epsilon else {}),
     }
 
 

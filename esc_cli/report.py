@@ -179,6 +179,13 @@ def load_runs(paths: list[Path]) -> tuple[str, dict[str, MethodCurves]]:
         )
         raise EscError(f"the runs are of {len(tasks)} different tasks ({by_task}); "
                        "eval compares the runs of one task")
+    scored = {eval_epsilon(run) for run in runs}
+    if len(scored) > 1:
+        by_eps = "; ".join(
+            f"{eps:g}: {', '.join(str(r.path) for r in runs if eval_epsilon(r) == eps)}"
+            for eps in sorted(scored))
+        raise EscError(f"the runs were scored with different --eval-epsilon ({by_eps}); "
+                       "compare runs evaluated by the same policy")
     methods: dict[str, MethodCurves] = {}
     for run in sorted(runs, key=lambda r: r.id):  # pooled seeds in an order that is fixed
         seeds, steps, success = read_run_curves(run)
@@ -216,6 +223,11 @@ def steps_to_threshold(steps: np.ndarray, mean: np.ndarray, threshold: float) ->
     """The first evaluation step where the mean success over seeds is >= threshold."""
     reached = np.flatnonzero(mean >= threshold)
     return int(steps[reached[0]]) if reached.size else None
+
+
+def eval_epsilon(run: Artifact) -> float:
+    """The epsilon of the policy that scored the run (absent from its config: 0, greedy)."""
+    return float(run.config.get("eval_epsilon", 0.0))
 
 
 def eval_episodes(curves: MethodCurves) -> int | None:
@@ -375,6 +387,10 @@ def summary_markdown(summary: dict) -> str:
         "distinguishable*. Fewer seeds: no verdict.",
         "",
     ]
+    eps = summary.get("eval_epsilon", 0.0)
+    lines += [(f"Success is scored by an epsilon-greedy policy, epsilon = {eps:g} "
+               "(--eval-epsilon), not greedily." if eps else
+               "Success is scored by the greedy policy (epsilon = 0)."), ""]
     if noise:
         lines += ["Mean binomial standard error of one seed's final success rate (the noise "
                   "inside each curve point): " + ", ".join(noise) + ".", ""]
@@ -523,6 +539,7 @@ def evaluate(
         "bootstrap_samples": config.bootstrap_samples,
         "seed": config.seed,
         "min_seeds": config.min_seeds,
+        "eval_epsilon": eval_epsilon(next(iter(methods.values())).runs[0]),
         "methods": method_summaries,
     }
     summary["comparisons"] = comparisons(summary)

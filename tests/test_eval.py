@@ -440,3 +440,17 @@ def test_curves_changed_after_the_run_are_refused(tmp_path, runs, damage, messag
 def test_bad_options_are_refused(tmp_path, runs, args, message):
     out = tmp_path / "r"
     assert_refused(invoke_eval(runs["dqn"].path, *args, "--out", out), message, tmp_path, out)
+
+
+def test_runs_scored_by_different_eval_policies_are_refused(tmp_path, runs):
+    noisy = make_run(tmp_path / "runs", "dqn", [[0, 0, 0, 1]] * 2, first_seed=10, name="e",
+                     extra_config={"eval_epsilon": 0.05})
+    out = tmp_path / "r"
+    assert_refused(invoke_eval("--runs", runs["dqn-embodied"].path, noisy.path, "--out", out),
+                   "scored with different --eval-epsilon", tmp_path, out)
+    same = make_run(tmp_path / "runs", "dqn-embodied", [[0, 0, 1, 1]] * 2, name="f",
+                    extra_config={"eval_epsilon": 0.05})
+    result = invoke_eval("--runs", same.path, noisy.path, "--out", out)
+    assert result.exit_code == 0, result.output
+    assert json.loads((out / "summary.json").read_text())["eval_epsilon"] == 0.05
+    assert "epsilon = 0.05 (--eval-epsilon)" in (out / "summary.md").read_text()

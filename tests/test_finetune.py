@@ -313,6 +313,10 @@ def test_cli_writes_curves_weights_and_config(tmp_path):
     (["--task", "goal", "--method", "er", "--hp", "v_input=psi"], "not a hyperparameter"),
     (["--task", "goal", "--method", "dqn", "--precision", "fp8"],
      "--precision fp8: unknown; choose one of fp32, bf16"),
+    (["--task", "goal", "--method", "dqn", "--eval-epsilon", "1.5"],
+     "--eval-epsilon 1.5: must be a probability in 0..1"),
+    (["--task", "goal", "--method", "dqn", "--eval-epsilon", "-0.1"],
+     "--eval-epsilon -0.1: must be a probability in 0..1"),
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, args, message):
     out = tmp_path / "run"
@@ -381,3 +385,30 @@ def test_resume_continues_an_interrupted_run_exactly(tmp_path, tiny_set, method,
         whole.path / "model.safetensors")
     assert all(torch.equal(cut_weights[k], whole_weights[k]) for k in whole_weights)
     assert not (out / ft.CHECKPOINT).exists()
+
+
+# -- the evaluation policy (--eval-epsilon) --------------------------------------------------
+def test_eval_epsilon_is_in_the_config_only_when_set():
+    spec = resolve_task("goal")
+    greedy = ft.run_config(small("dqn", 1, task="goal"), spec, ft.make_hyper("dqn"))
+    assert "eval_epsilon" not in greedy  # greedy runs keep the ids they had before the option
+    noisy = ft.run_config(small("dqn", 1, task="goal", eval_epsilon=0.05), spec,
+                          ft.make_hyper("dqn"))
+    assert noisy["eval_epsilon"] == 0.05
+
+
+def test_eval_epsilon_1_scores_the_uniform_policy_from_each_seeds_own_stream():
+    """At epsilon 1 no network acts: two methods score the same, seed by seed, and a seed
+    scores the same alone or among others; the greedy score differs."""
+    def curves(method, seeds, first=0, eps=1.0):
+        r = runner(small(method, seeds, seed=first, steps=200, task="pickup-grey-box",
+                         eval_epsilon=eps))
+        rows, _ = ft.train(r)
+        return {(seed, step): (success, ret) for seed, step, success, ret in rows}
+
+    both = curves("dqn", 2)
+    assert curves("dqn-no-text", 2) == both
+    assert curves("dqn", 1, first=1)[(1, 200)] == both[(1, 200)]
+    assert both[(0, 200)] != both[(1, 200)]  # streams differ between seeds
+    greedy = curves("dqn", 2, eps=0.0)
+    assert greedy != both
