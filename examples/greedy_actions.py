@@ -1,0 +1,105 @@
+"""What a run's final greedy policy does: the share of each action, and how many episodes
+end stuck, repeating one action that changes nothing (a pickup, drop or toggle with nothing
+to act on, or a forward into a wall) until the step limit.
+
+    python examples/greedy_actions.py RUN [--set SET] [--episodes 50]
+
+RUN is an esc finetune artifact; SET the set it was trained with (dqn-embodied, dqn-vae).
+The episodes are fresh ones (env seeds of their own), played with epsilon = 0, as
+esc finetune's evaluation plays them. Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file
+
+from esc_cli import finetune as ft
+from esc_cli.artifacts import open_artifact
+from esc_cli.domains import N_ACTIONS, VIEW
+from esc_cli.networks import torch_threads
+from esc_cli.tasks import TaskEnv, resolve_task
+
+ACTIONS = ("left", "right", "forward", "pickup", "drop", "toggle")
+STUCK_TAIL = 20  # an episode is stuck when it times out after this many same no-op steps
+
+
+def load_runner(run_path: Path, set_path: Path | None) -> ft.Runner:
+    """A Runner built from the run's config, its Q networks holding the run's weights."""
+    run = open_artifact(run_path, kind="run")
+    c = run.config
+    params = c.get("task_params") or {}
+    config = ft.FinetuneConfig(task=c["task"], method=c["method"], seeds=c["seeds"],
+                               seed=c["seed"], steps=c["steps"], eval_every=c["eval_every"],
+                               eval_episodes=1, room_size=params.get("size"),
+                               boxes=params.get("boxes"),
+                               max_episode_steps=params.get("max_steps"), hyper=c["hyper"])
+    spec = resolve_task(config.task, config.room_size, config.boxes, config.max_episode_steps)
+    runner = ft.Runner(config, spec, ft.make_hyper(config.method, config.hyper),
+                       ft.open_pretrained(config.method, set_path))
+    weights = load_file(str(run.path / "model.safetensors"))
+    runner.agent.q.load_state_dict({k[2:]: v for k, v in weights.items() if k.startswith("q.")})
+    runner.agent.q.weights_changed()
+    return runner
+
+
+@torch.no_grad()
+def play(runner: ft.Runner, episodes: int) -> dict:
+    """Greedy episodes of every seed at once; action counts, success and stuck episodes."""
+    n = len(runner.seeds)
+    counts = Counter()
+    success = np.zeros((n, episodes))
+    stuck = np.zeros((n, episodes))
+    for j in range(episodes):
+        envs = [TaskEnv(runner.spec) for _ in range(n)]
+        first = [env.reset(seed=ft.env_seed(s, 9, j)) for env, s in zip(envs, runner.seeds,
+                                                                        strict=True)]
+        obs = np.stack([view for view, _ in first])  # (N, 7, 7, 3)
+        texts = [text for _, text in first]
+        active = np.ones(n, bool)
+        history: list[list[tuple[int, bytes]]] = [[] for _ in range(n)]
+        while active.any():
+            obs_ids = torch.from_numpy(runner.views.ids(obs.reshape(-1, VIEW, VIEW, 3)))
+            text_ids = torch.from_numpy(runner._text_ids(texts))
+            q = runner.agent.q(runner.agent.inputs(None, obs_ids[:, None], text_ids[:, None]))
+            greedy = q[:, 0].argmax(-1).numpy()  # (N,)
+            for i in np.flatnonzero(active):
+                action = int(greedy[i])
+                counts[ACTIONS[action]] += 1
+                view, text, _, term, trunc, info = envs[i].step(action)
+                history[i].append((action, obs[i].tobytes() + texts[i].encode()))
+                obs[i], texts[i] = view, text
+                if term or trunc:
+                    active[i] = False
+                    success[i, j] = info["success"]
+                    tail = history[i][-STUCK_TAIL:]
+                    stuck[i, j] = (trunc and not term and len(tail) == STUCK_TAIL
+                                   and len(set(tail)) == 1)  # one action, one observation
+    total = sum(counts.values())
+    return {"seeds": n, "episodes_per_seed": episodes,
+            "success": round(float(success.mean()), 3),
+            "stuck_share": round(float(stuck.mean()), 3),
+            "action_share": {a: round(counts[a] / total, 3) for a in ACTIONS},
+            "stuck_share_per_seed": [round(float(v), 3) for v in stuck.mean(axis=1)]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--set", type=Path, default=None)
+    parser.add_argument("--episodes", type=int, default=50)
+    args = parser.parse_args()
+    with torch_threads(1):
+        runner = load_runner(args.run, args.set)
+        assert N_ACTIONS == len(ACTIONS)
+        print(json.dumps({"run": str(args.run), **play(runner, args.episodes)}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,62 @@
+"""examples/greedy_actions.py on a real (tiny) run: the action shares, success and stuck
+episodes of its final greedy policy."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from esc_cli.cli import app
+
+SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "greedy_actions.py"
+
+
+def test_greedy_actions_reports_shares_and_stuck_episodes(tmp_path):
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, [
+        "finetune", "--task", "pickup-grey-box", "--method", "dqn", "--seeds", "2",
+        "--steps", "300", "--eval-every", "300", "--eval-episodes", "2",
+        "--hp", "learning_starts=50", "--hp", "hidden=16", "--no-tensorboard",
+        "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    shown = subprocess.run([sys.executable, str(SCRIPT), str(out), "--episodes", "3"],
+                           capture_output=True, text=True, check=True)
+    report = json.loads(shown.stdout)
+    assert report["seeds"] == 2 and report["episodes_per_seed"] == 3
+    assert abs(sum(report["action_share"].values()) - 1.0) < 0.01
+    assert 0.0 <= report["stuck_share"] <= 1.0 and len(report["stuck_share_per_seed"]) == 2
+    assert 0.0 <= report["success"] <= 1.0
+
+
+def test_a_policy_that_always_picks_up_is_stuck_unless_it_succeeds(tmp_path):
+    """Q's last layer set to prefer pickup everywhere: every action is a pickup, and each
+    episode either succeeds (the grey box in front at once) or repeats the no-op to the end."""
+    import importlib.util
+
+    import torch
+
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, [
+        "finetune", "--task", "pickup-grey-box", "--method", "dqn-no-text", "--seeds", "1",
+        "--steps", "100", "--eval-every", "100", "--eval-episodes", "1",
+        "--hp", "learning_starts=200", "--hp", "hidden=8", "--no-tensorboard",
+        "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    spec = importlib.util.spec_from_file_location("greedy_actions", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    runner = module.load_runner(out, None)
+    last = runner.agent.q.layers[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+        last.bias[..., 3] = 1.0  # pickup
+    runner.agent.q.weights_changed()
+    report = module.play(runner, episodes=10)
+    assert report["action_share"]["pickup"] == 1.0
+    assert report["stuck_share"] + report["success"] == 1.0
+    assert report["stuck_share"] > 0.5
