@@ -6,7 +6,7 @@
 # each was chosen from a measured dqn curve). TASKS picks the tasks (default all three).
 # Runs go PARALLEL at a time (one torch thread each) and resume (--resume) when the script
 # is run again; then esc eval per task into docs/verdict/<task>/. SET defaults to the paper
-# pipeline's set. WAIT_SET=1 lets the jobs that need the set wait for its manifest (for a
+# pipeline's set (SET=pretrained/paper/set is the same set, shipped). WAIT_SET=1 lets the jobs that need the set wait for its manifest (for a
 # build-set still running), while dqn and dqn-no-text, which need nothing, start at once.
 set -euo pipefail
 SET=${SET:-artifacts/pipeline-paper/set}
@@ -25,20 +25,31 @@ add() {  # add TASK NAME METHOD [options...]
   case $method in dqn-embodied|dqn-vae|er) wait=$wait_set;; esac
   jobs+=("${wait}esc finetune --task $task --steps $(steps_of "$task") --method $method --set $SET $common $* --out $OUT/$task/$name")
 }
-for task in $TASKS; do
-  for method in dqn-no-text dqn dqn-embodied er dqn-vae; do add "$task" $method $method; done
-  if [ "$task" = put-near ]; then
-    add put-near dqn-embodied-psi dqn-embodied --hp v_input=psi
-    add put-near dqn-embodied-mix0.5 dqn-embodied --hp q_target_mix=0.5
-  fi
+# METHODS picks the methods (default all five); the jobs go method by method, each method
+# on every task, so that the tasks advance together
+for method in ${METHODS:-dqn-embodied dqn dqn-no-text dqn-vae er}; do
+  for task in $TASKS; do add "$task" $method $method; done
 done
-printf '%s\n' "${jobs[@]}" | xargs -P "${PARALLEL:-2}" -I{} bash -c '{} > /dev/null'
+if [[ " $TASKS " == *" put-near "* && -z "${METHODS:-}" ]]; then
+  add put-near dqn-embodied-psi dqn-embodied --hp v_input=psi
+  add put-near dqn-embodied-mix0.5 dqn-embodied --hp q_target_mix=0.5
+fi
+printf '%s\n' "${jobs[@]}" | xargs -P "${PARALLEL:-2}" -I{} bash -c '{} > /dev/null' ||
+  echo "some runs did not complete (their errors are above); the complete ones are evaluated"
+# esc eval per task once all five methods' runs are complete
 for task in $TASKS; do
+  missing=""
+  for method in dqn-embodied dqn er dqn-vae dqn-no-text; do
+    [ -f "$OUT/$task/$method/manifest.json" ] || missing="$missing $method"
+  done
+  if [ -n "$missing" ]; then echo "docs/verdict/$task: not evaluated yet, no complete run of:$missing"; continue; fi
   esc eval --runs $OUT/$task/{dqn-embodied,dqn,er,dqn-vae,dqn-no-text} --out docs/verdict/$task
 done
 # the ablations (ours): eval labels each as dqn-embodied[name=value] and compares Algorithm 2
 # with it and with dqn
-if [[ " $TASKS " == *" put-near "* ]]; then
-  esc eval --runs $OUT/put-near/{dqn-embodied,dqn-embodied-psi,dqn-embodied-mix0.5,dqn} \
-    --out docs/verdict/put-near-ablations
+ablations=("$OUT"/put-near/{dqn-embodied,dqn-embodied-psi,dqn-embodied-mix0.5,dqn})
+complete=1
+for run in "${ablations[@]}"; do [ -f "$run/manifest.json" ] || complete=0; done
+if [[ " $TASKS " == *" put-near "* && $complete = 1 ]]; then
+  esc eval --runs "${ablations[@]}" --out docs/verdict/put-near-ablations
 fi
