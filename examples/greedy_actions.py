@@ -33,6 +33,9 @@ STUCK_TAIL = 20  # an episode is stuck when it times out after this many same no
 def load_runner(run_path: Path, set_path: Path | None) -> ft.Runner:
     """A Runner built from the run's config, its Q networks holding the run's weights."""
     run = open_artifact(run_path, kind="run")
+    if run.manifest.get("runtime", {}).get("weights") is False:
+        raise SystemExit(f"error: {run_path}: was kept without its weights "
+                         "(examples/keep_curves.py); pass the full run")
     c = run.config
     params = c.get("task_params") or {}
     config = ft.FinetuneConfig(task=c["task"], method=c["method"], seeds=c["seeds"],
