@@ -5,12 +5,16 @@
 # Step budgets: STEPS_PUT_NEAR, STEPS_GOAL, STEPS_PICKUP (README, "Step budgets", says how
 # each was chosen from a measured dqn curve). TASKS picks the tasks (default all three).
 # Runs go PARALLEL at a time (one torch thread each) and resume (--resume) when the script
-# is run again; then esc eval per task into docs/verdict/<task>/. SET defaults to the paper
-# pipeline's set (SET=pretrained/paper/set is the same set, shipped). WAIT_SET=1 lets the jobs that need the set wait for its manifest (for a
+# is run again (from the repository's root); then esc eval per task into docs/verdict/<task>/. Each finished run is kept
+# without its weights in KEEP/<task>/<name> (docs/verdict/runs: small, committed; see
+# examples/keep_curves.py), a run kept there is not run again, and eval reads the kept runs,
+# so the comparison can be finished over several checkouts. SET defaults to the shipped
+# paper set (pretrained/paper/set, the paper pipeline's set a6befd0d37b2). WAIT_SET=1 lets the jobs that need the set wait for its manifest (for a
 # build-set still running), while dqn and dqn-no-text, which need nothing, start at once.
 set -euo pipefail
-SET=${SET:-artifacts/pipeline-paper/set}
+SET=${SET:-pretrained/paper/set}
 OUT=${OUT:-artifacts/verdict}
+KEEP=${KEEP:-docs/verdict/runs}
 TASKS=${TASKS:-put-near goal pickup-grey-box}
 common="--seeds 16 --eval-every 10000 --eval-episodes 20 --seed 0 --resume --json"
 wait_set=""
@@ -22,8 +26,9 @@ steps_of() {
 jobs=()
 add() {  # add TASK NAME METHOD [options...]
   local task=$1 name=$2 method=$3 wait=""; shift 3
+  if [ -f "$KEEP/$task/$name/manifest.json" ]; then return; fi  # finished in an earlier checkout
   case $method in dqn-embodied|dqn-vae|er) wait=$wait_set;; esac
-  jobs+=("${wait}esc finetune --task $task --steps $(steps_of "$task") --method $method --set $SET $common $* --out $OUT/$task/$name")
+  jobs+=("${wait}esc finetune --task $task --steps $(steps_of "$task") --method $method --set $SET $common $* --out $OUT/$task/$name && python examples/keep_curves.py $OUT/$task/$name $KEEP/$task/$name")
 }
 # METHODS picks the methods (default all five); the jobs go method by method, each method
 # on every task, so that the tasks advance together
@@ -34,20 +39,20 @@ if [[ " $TASKS " == *" put-near "* && -z "${METHODS:-}" ]]; then
   add put-near dqn-embodied-psi dqn-embodied --hp v_input=psi
   add put-near dqn-embodied-mix0.5 dqn-embodied --hp q_target_mix=0.5
 fi
-printf '%s\n' "${jobs[@]}" | xargs -P "${PARALLEL:-2}" -I{} bash -c '{} > /dev/null' ||
+printf '%s\n' "${jobs[@]}" | xargs -P "${PARALLEL:-2}" -I{} bash -c '({}) > /dev/null' ||
   echo "some runs did not complete (their errors are above); the complete ones are evaluated"
 # esc eval per task once all five methods' runs are complete
 for task in $TASKS; do
   missing=""
   for method in dqn-embodied dqn er dqn-vae dqn-no-text; do
-    [ -f "$OUT/$task/$method/manifest.json" ] || missing="$missing $method"
+    [ -f "$KEEP/$task/$method/manifest.json" ] || missing="$missing $method"
   done
   if [ -n "$missing" ]; then echo "docs/verdict/$task: not evaluated yet, no complete run of:$missing"; continue; fi
-  esc eval --runs $OUT/$task/{dqn-embodied,dqn,er,dqn-vae,dqn-no-text} --out docs/verdict/$task
+  esc eval --runs $KEEP/$task/{dqn-embodied,dqn,er,dqn-vae,dqn-no-text} --out docs/verdict/$task
 done
 # the ablations (ours): eval labels each as dqn-embodied[name=value] and compares Algorithm 2
 # with it and with dqn
-ablations=("$OUT"/put-near/{dqn-embodied,dqn-embodied-psi,dqn-embodied-mix0.5,dqn})
+ablations=("$KEEP"/put-near/{dqn-embodied,dqn-embodied-psi,dqn-embodied-mix0.5,dqn})
 complete=1
 for run in "${ablations[@]}"; do [ -f "$run/manifest.json" ] || complete=0; done
 if [[ " $TASKS " == *" put-near "* && $complete = 1 ]]; then
