@@ -5,12 +5,13 @@
 # Step budgets: STEPS_PUT_NEAR, STEPS_GOAL, STEPS_PICKUP (README, "Step budgets", says how
 # each was chosen from a measured dqn curve). TASKS picks the tasks (default all three).
 # Runs go PARALLEL at a time (one torch thread each) and resume (--resume) when the script
-# is run again (from the repository's root); then esc eval per task into docs/verdict/<task>/. Each finished run is kept
-# without its weights in KEEP/<task>/<name> (docs/verdict/runs: small, committed; see
-# examples/keep_curves.py), a run kept there is not run again, and eval reads the kept runs,
-# so the comparison can be finished over several checkouts. SET defaults to the shipped
-# paper set (pretrained/paper/set, the paper pipeline's set a6befd0d37b2). WAIT_SET=1 lets the jobs that need the set wait for its manifest (for a
-# build-set still running), while dqn and dqn-no-text, which need nothing, start at once.
+# is run again, from the repository's root; then esc eval per task into docs/verdict/<task>/.
+# Each finished run is kept without its weights in KEEP/<task>/<name> (docs/verdict/runs:
+# small, committed; examples/keep_curves.py); a kept run is not run again, and eval reads
+# the kept runs, so the comparison can be finished over several checkouts. SET defaults to
+# the shipped paper set (pretrained/paper/set, the paper pipeline's set a6befd0d37b2).
+# WAIT_SET=1 lets the jobs that need the set wait for its manifest (for a build-set still
+# running), while dqn and dqn-no-text, which need nothing, start at once.
 set -euo pipefail
 SET=${SET:-pretrained/paper/set}
 OUT=${OUT:-artifacts/verdict}
