@@ -22,7 +22,7 @@ from safetensors.torch import load_file
 
 from esc_cli import finetune as ft
 from esc_cli.artifacts import open_artifact
-from esc_cli.domains import N_ACTIONS, VIEW
+from esc_cli.domains import VIEW
 from esc_cli.networks import torch_threads
 from esc_cli.tasks import TaskEnv, resolve_task
 
@@ -100,7 +100,6 @@ def main() -> None:
     args = parser.parse_args()
     with torch_threads(1):
         runner = load_runner(args.run, args.set)
-        assert N_ACTIONS == len(ACTIONS)
         print(json.dumps({"run": str(args.run), **play(runner, args.episodes)}))
 
 

@@ -15,14 +15,21 @@ from esc_cli.cli import app
 SCRIPT = Path(__file__).resolve().parents[1] / "examples" / "greedy_actions.py"
 
 
-def test_greedy_actions_reports_shares_and_stuck_episodes(tmp_path):
+def tiny_run(tmp_path: Path, method: str, seeds: int, steps: int, hidden: int,
+             learning_starts: int) -> Path:
+    """A real pickup-grey-box run, one evaluation at its last step."""
     out = tmp_path / "run"
     result = CliRunner().invoke(app, [
-        "finetune", "--task", "pickup-grey-box", "--method", "dqn", "--seeds", "2",
-        "--steps", "300", "--eval-every", "300", "--eval-episodes", "2",
-        "--hp", "learning_starts=50", "--hp", "hidden=16", "--no-tensorboard",
-        "--out", str(out), "--json"])
+        "finetune", "--task", "pickup-grey-box", "--method", method, "--seeds", str(seeds),
+        "--steps", str(steps), "--eval-every", str(steps), "--eval-episodes", "2",
+        "--hp", f"learning_starts={learning_starts}", "--hp", f"hidden={hidden}",
+        "--no-tensorboard", "--out", str(out), "--json"])
     assert result.exit_code == 0, result.output
+    return out
+
+
+def test_greedy_actions_reports_shares_and_stuck_episodes(tmp_path):
+    out = tiny_run(tmp_path, "dqn", seeds=2, steps=300, hidden=16, learning_starts=50)
     shown = subprocess.run([sys.executable, str(SCRIPT), str(out), "--episodes", "3"],
                            capture_output=True, text=True, check=True)
     report = json.loads(shown.stdout)
@@ -39,13 +46,7 @@ def test_a_policy_that_always_picks_up_is_stuck_unless_it_succeeds(tmp_path):
 
     import torch
 
-    out = tmp_path / "run"
-    result = CliRunner().invoke(app, [
-        "finetune", "--task", "pickup-grey-box", "--method", "dqn-no-text", "--seeds", "1",
-        "--steps", "100", "--eval-every", "100", "--eval-episodes", "1",
-        "--hp", "learning_starts=200", "--hp", "hidden=8", "--no-tensorboard",
-        "--out", str(out), "--json"])
-    assert result.exit_code == 0, result.output
+    out = tiny_run(tmp_path, "dqn-no-text", seeds=1, steps=100, hidden=8, learning_starts=200)
     spec = importlib.util.spec_from_file_location("greedy_actions", SCRIPT)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
