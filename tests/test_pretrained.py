@@ -4,6 +4,7 @@ checkout (no dataset there), wherever the checkout lies; damage is one line nami
 from __future__ import annotations
 
 import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -27,15 +28,35 @@ def finetune(set_path: Path, out: Path, method: str = "dqn-embodied"):
                   "--hp", "learning_starts=100", "--no-tensorboard", "--out", out)
 
 
+def shipped_files(root: Path) -> list[Path]:
+    """The files under ``root`` that the repository ships: git's tracked ones in a checkout
+    (a dataset rebuilt there by collect is ignored, not shipped), else all but a dataset."""
+    listed = subprocess.run(["git", "ls-files", "-z", "--", "."], cwd=root,
+                            capture_output=True, text=True)
+    if listed.returncode == 0:
+        return [root / name for name in listed.stdout.split("\0") if name]
+    return [f for f in root.rglob("*") if f.is_file() and "dataset" not in f.parts]
+
+
+def copy_shipped(scale: str, dest: Path) -> Path:
+    """A fresh clone's ``pretrained/<scale>`` at ``dest``: the vae, sf and set only, so a
+    dataset rebuilt in this checkout (README: er needs it) does not leak into the tests."""
+    for kind in ("vae", "sf", "set"):
+        shutil.copytree(PRETRAINED / scale / kind, dest / kind)
+    return dest
+
+
 @pytest.mark.parametrize("scale", SHIPPED)
 def test_the_shipped_pieces_are_intact_and_small(scale):
     root = PRETRAINED / scale
     for kind in ("vae", "sf", "set"):
         assert open_artifact(root / kind, kind=kind).kind == kind
         assert verify_one(root / kind).ok, kind
-    assert not (root / "dataset").exists()  # too big to ship: collect rebuilds it
-    size = sum(f.stat().st_size for f in root.rglob("*") if f.is_file())
-    assert size < 20 * 2**20
+    files = shipped_files(root)
+    assert files, root
+    # too big to ship: collect rebuilds it (README), and .gitignore keeps a rebuilt one out
+    assert not any(f.relative_to(root).parts[0] == "dataset" for f in files)
+    assert sum(f.stat().st_size for f in files) < 20 * 2**20
 
 
 @pytest.mark.parametrize("scale", SHIPPED)
@@ -43,8 +64,7 @@ def test_the_shipped_pieces_are_intact_and_small(scale):
 def test_finetune_runs_from_the_shipped_set_in_a_moved_checkout(tmp_path, scale, method):
     """A fresh clone lies anywhere: the lineage (set -> sf -> vae) is found by relative path,
     and the absent dataset is a one-line note, not an error."""
-    moved = tmp_path / "elsewhere" / "pretrained" / scale
-    shutil.copytree(PRETRAINED / scale, moved)
+    moved = copy_shipped(scale, tmp_path / "elsewhere" / "pretrained" / scale)
     result = finetune(moved / "set", tmp_path / "run", method)
     assert result.exit_code == 0, result.output
     assert "is not here; " + method + " does not need it (er does)" in result.output
@@ -56,7 +76,8 @@ def test_finetune_runs_from_the_shipped_set_in_a_moved_checkout(tmp_path, scale,
 
 @pytest.mark.parametrize("scale", SHIPPED)
 def test_er_without_the_dataset_names_it_and_how_to_rebuild(tmp_path, scale):
-    result = finetune(PRETRAINED / scale / "set", tmp_path / "run", "er")
+    clone = copy_shipped(scale, tmp_path / "pretrained" / scale)
+    result = finetune(clone / "set", tmp_path / "run", "er")
     assert result.exit_code == 2
     assert "its dataset input" in result.output and "esc collect" in result.output
     assert len(result.output.strip().splitlines()) == 1
@@ -66,8 +87,7 @@ def test_er_without_the_dataset_names_it_and_how_to_rebuild(tmp_path, scale):
 @pytest.mark.parametrize("scale", SHIPPED)
 @pytest.mark.parametrize("damage", ["missing", "truncated"])
 def test_a_damaged_shipped_sf_is_one_line_naming_the_file(tmp_path, scale, damage):
-    copy = tmp_path / scale
-    shutil.copytree(PRETRAINED / scale, copy)
+    copy = copy_shipped(scale, tmp_path / scale)
     weights = copy / "sf" / "model.safetensors"
     if damage == "missing":
         weights.unlink()
@@ -82,8 +102,7 @@ def test_a_damaged_shipped_sf_is_one_line_naming_the_file(tmp_path, scale, damag
 
 @pytest.mark.parametrize("scale", SHIPPED)
 def test_info_shows_where_each_shipped_input_came_from(tmp_path, scale, monkeypatch):
-    moved = tmp_path / "pretrained" / scale
-    shutil.copytree(PRETRAINED / scale, moved)
+    moved = copy_shipped(scale, tmp_path / "pretrained" / scale)
     monkeypatch.setattr(console.console, "width", 400)  # one table row a line
     result = invoke("info", moved / "set")
     assert result.exit_code == 0, result.output
