@@ -31,9 +31,12 @@ def finetune(set_path: Path, out: Path, method: str = "dqn-embodied"):
 def shipped_files(root: Path) -> list[Path]:
     """The files under ``root`` that the repository ships: git's tracked ones in a checkout
     (a dataset rebuilt there by collect is ignored, not shipped), else all but a dataset."""
-    listed = subprocess.run(["git", "ls-files", "-z", "--", "."], cwd=root,
-                            capture_output=True, text=True)
-    if listed.returncode == 0:
+    try:
+        listed = subprocess.run(["git", "ls-files", "-z", "--", "."], cwd=root,
+                                capture_output=True, text=True)
+    except FileNotFoundError:  # no git on this machine
+        listed = None
+    if listed is not None and listed.returncode == 0 and listed.stdout:
         return [root / name for name in listed.stdout.split("\0") if name]
     return [f for f in root.rglob("*") if f.is_file() and "dataset" not in f.parts]
 
