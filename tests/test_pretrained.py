@@ -16,6 +16,7 @@ from esc_cli.cli import app
 
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
 SHIPPED = ["small", "paper"]  # the scales whose vae, sf and set are in the repository
+PIECES = ("vae", "sf", "set")  # what pretrained/<scale>/ ships (the dataset is rebuilt)
 
 
 def invoke(*args):
@@ -44,7 +45,7 @@ def shipped_files(root: Path) -> list[Path]:
 def copy_shipped(scale: str, dest: Path) -> Path:
     """A fresh clone's ``pretrained/<scale>`` at ``dest``: the vae, sf and set only, so a
     dataset rebuilt in this checkout (README: er needs it) does not leak into the tests."""
-    for kind in ("vae", "sf", "set"):
+    for kind in PIECES:
         shutil.copytree(PRETRAINED / scale / kind, dest / kind)
     return dest
 
@@ -52,7 +53,7 @@ def copy_shipped(scale: str, dest: Path) -> Path:
 @pytest.mark.parametrize("scale", SHIPPED)
 def test_the_shipped_pieces_are_intact_and_small(scale):
     root = PRETRAINED / scale
-    for kind in ("vae", "sf", "set"):
+    for kind in PIECES:
         assert open_artifact(root / kind, kind=kind).kind == kind
         assert verify_one(root / kind).ok, kind
     files = shipped_files(root)
