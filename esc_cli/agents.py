@@ -14,9 +14,11 @@ import copy
 from typing import TYPE_CHECKING
 
 import torch
+import torch.nn.functional as F
+from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
 
 from esc_cli.domains import N_ACTIONS, VIEW
-from esc_cli.qnets import BatchedMLP, per_seed_mse
+from esc_cli.qnets import BatchedMLP, per_seed_loss
 from esc_cli.tables import ViewTable
 from esc_cli.text import TEXT_DIM, TextTable
 
@@ -26,13 +28,24 @@ if TYPE_CHECKING:
 
 
 # -- targets (Algorithm 2 and DQN) -----------------------------------------------------------
-def dqn_target(reward, terminated, q_next, gamma: float):
+# ``gamma`` is the bootstrap's discount: the float gamma for one-step targets, or (N, B)
+# gamma^k for n-step ones (k <= n: the steps summed into ``reward`` before an episode's end).
+# ``best`` (..., 1), if given, is the action whose value is bootstrapped (Double DQN: the
+# online net's argmax); None is the target net's own argmax, i.e. max_a' Q_target(x', a').
+def bootstrap_value(q_next, best=None):
+    """Q_target(x', a*) (...): max_a' Q_target(x', a') without ``best``, else at ``best``."""
+    if best is None:
+        return q_next.max(dim=-1).values
+    return q_next.gather(-1, best).squeeze(-1)
+
+
+def dqn_target(reward, terminated, q_next, gamma, best=None):
     """r + gamma * max_a' Q_target(x', a'); reward, terminated (N, B), q_next (N, B, 6)."""
-    return reward + gamma * (1.0 - terminated) * q_next.max(dim=-1).values
+    return reward + gamma * (1.0 - terminated) * bootstrap_value(q_next, best)
 
 
-def embodied_q_target(reward, terminated, q_next, next_protos, v_of_proto, gamma: float,
-                      mix: float = 1.0):
+def embodied_q_target(reward, terminated, q_next, next_protos, v_of_proto, gamma,
+                      mix: float = 1.0, best=None):
     """Q's target r + gamma * V_proj(Pi(x', argmax_a' Q(x', a'))), from the target nets.
 
     q_next (..., 6) = Q_target(x', .); next_protos (..., 6) = the key of V_proj's input for
@@ -42,19 +55,52 @@ def embodied_q_target(reward, terminated, q_next, next_protos, v_of_proto, gamma
 
     ``mix`` (the ``q_target_mix`` ablation, beta): the bootstrap becomes
     beta * V_proj(Pi(x', a*)) + (1 - beta) * max_a' Q_target(x', a'); 1 is Algorithm 2
-    (exactly: the mix is not computed), 0 is DQN's target (exactly).
+    (exactly: the mix is not computed), 0 is DQN's target (exactly). With ``best`` (Double
+    DQN) a* is the online net's argmax, and the mix's DQN part Q_target(x', a*).
     """
-    best = q_next.argmax(dim=-1, keepdim=True)  # (..., 1): a* = argmax_a' Q_target(x', a')
+    if best is None:
+        best = q_next.argmax(dim=-1, keepdim=True)  # (..., 1): a* = argmax_a' Q_target(x', a')
     e_next = next_protos.gather(-1, best).squeeze(-1)  # (...): Pi(x', a*)
     bootstrap = v_of_proto(e_next)  # (...)
-    if mix != 1.0:
-        bootstrap = mix * bootstrap + (1.0 - mix) * q_next.max(dim=-1).values
+    if mix != 1.0:  # Q_target(x', a*) is max_a' Q_target(x', a') when a* is its argmax
+        bootstrap = mix * bootstrap + (1.0 - mix) * q_next.gather(-1, best).squeeze(-1)
     return reward + gamma * (1.0 - terminated) * bootstrap
 
 
-def embodied_v_target(reward, terminated, q_next, gamma: float):
+def embodied_v_target(reward, terminated, q_next, gamma, best=None):
     """V_proj's target r + gamma * max_a' Q_target(x', a') (the DQN target)."""
-    return dqn_target(reward, terminated, q_next, gamma)
+    return dqn_target(reward, terminated, q_next, gamma, best)
+
+
+# -- observation encodings -----------------------------------------------------------------
+N_OBJECTS, N_COLORS, N_STATES = len(OBJECT_TO_IDX), len(COLOR_TO_IDX), len(STATE_TO_IDX)
+ONEHOT_CELL = N_OBJECTS + N_COLORS + N_STATES  # 20 bits a cell, as OneHotPartialObsWrapper
+
+
+def onehot_views(views: torch.Tensor) -> torch.Tensor:
+    """MiniGrid's one-hot view (``OneHotPartialObsWrapper``), flattened: (..., 7, 7, 3)
+    uint8 -> (..., 7 * 7 * 20) float32, each cell's object, colour and state bits."""
+    v = views.long()
+    cells = torch.cat([F.one_hot(v[..., 0], N_OBJECTS), F.one_hot(v[..., 1], N_COLORS),
+                       F.one_hot(v[..., 2], N_STATES)], dim=-1)  # (..., 7, 7, 20)
+    return cells.flatten(-3).float()
+
+
+def encode_views(views: torch.Tensor, encoding: str) -> torch.Tensor:
+    """Q's x from views (..., 7, 7, 3): the 147 raw cell values, or the one-hot bits."""
+    if encoding == "onehot":
+        return onehot_views(views)
+    return views.flatten(-3).float()
+
+
+def clip_grad_norm_per_seed(params, max_norm: float) -> None:
+    """Scale each seed's gradient (slice s of every (N, ...) parameter) to a norm of at most
+    ``max_norm``, seed by seed, so clipping one seed never touches another."""
+    grads = [p.grad for p in params if p.grad is not None]
+    norms = torch.stack([g.flatten(1).square().sum(dim=1) for g in grads]).sum(dim=0).sqrt()
+    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)  # (N,)
+    for g in grads:
+        g.mul_(scale.view(-1, *([1] * (g.dim() - 1))))
 
 
 # -- the agent: batched networks and their inputs ----------------------------------------------
@@ -65,8 +111,8 @@ class Agent:
                  texts: TextTable | None, pretrained: Pretrained, precision: str = "fp32"):
         self.method, self.hyper, self.views, self.texts = method, hyper, views, texts
         n = len(seeds)
-        x_dim = VIEW * VIEW * 3
-        if method == "dqn-vae":
+        x_dim = VIEW * VIEW * (ONEHOT_CELL if hyper.obs_encoding == "onehot" else 3)
+        if method == "dqn-vae":  # its x is phi_VAE(x), whatever obs_encoding says
             x_dim = int(views.values["phi"].shape[1])
         in_dim = x_dim + (TEXT_DIM if texts is not None else 0)
         # precision: the matmuls' (esc_cli.qnets); weights, Adam and targets stay float32
@@ -90,7 +136,7 @@ class Agent:
             x = self.views.values["phi"][obs_ids]  # (N, B, d)
         else:
             views = obs_views if obs_views is not None else self.views.views[obs_ids]
-            x = views.flatten(-3).float()  # (N, B, 147)
+            x = encode_views(views, self.hyper.obs_encoding)  # (N, B, 147) or (N, B, 980)
         if self.texts is None:
             return x
         return torch.cat([x, self.texts.vectors[text_ids]], dim=-1)  # (N, B, 147 + 384)
@@ -113,32 +159,46 @@ class Agent:
             self.v_target.load_state_dict(self.v.state_dict())
             self.v_target.weights_changed()
 
+    def targets(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Q's target and (dqn-embodied) V_proj's, (N, B) each, from the target nets.
+
+        ``batch["reward"]`` is the (n-step) reward sum and ``batch["discount"]``, when
+        present, its bootstrap discount gamma^k (N, B); without it, gamma."""
+        h = self.hyper
+        reward, terminated = batch["reward"], batch["terminated"]
+        gamma = batch.get("discount", h.gamma)
+        q_next = self.q_target(batch["next_input"])  # (N, B, 6)
+        best = None
+        if h.double:  # a* from the online net, its value from the target net
+            best = self.q(batch["next_input"]).argmax(dim=-1, keepdim=True)  # (N, B, 1)
+        if self.method == "dqn-embodied":
+            y_q = embodied_q_target(reward, terminated, q_next, batch["next_protos"],
+                                    self.v_target_of_proto, gamma, h.q_target_mix, best)
+            return y_q, embodied_v_target(reward, terminated, q_next, gamma, best)
+        return dqn_target(reward, terminated, q_next, gamma, best), None
+
+    def _step(self, net, opt, loss) -> None:
+        opt.zero_grad()
+        loss.backward()
+        if self.hyper.max_grad_norm > 0:
+            clip_grad_norm_per_seed(list(net.parameters()), self.hyper.max_grad_norm)
+        opt.step()
+        net.weights_changed()
+
     def update(self, batch: dict) -> dict[str, float]:
         """One iteration: both targets from the target nets, then Q's step, then V_proj's."""
         h = self.hyper
-        reward, terminated, action = batch["reward"], batch["terminated"], batch["action"]
+        reward, action = batch["reward"], batch["action"]
         with torch.no_grad():
-            q_next = self.q_target(batch["next_input"])  # (N, B, 6)
-            if self.method == "dqn-embodied":
-                y_q = embodied_q_target(reward, terminated, q_next, batch["next_protos"],
-                                        self.v_target_of_proto, h.gamma, h.q_target_mix)
-                y_v = embodied_v_target(reward, terminated, q_next, h.gamma)
-            else:
-                y_q = dqn_target(reward, terminated, q_next, h.gamma)  # (N, B)
+            y_q, y_v = self.targets(batch)
         q_taken = self.q(batch["input"]).gather(-1, action[..., None]).squeeze(-1)  # (N, B)
-        q_loss = per_seed_mse(q_taken, y_q)
-        self.q_opt.zero_grad()
-        q_loss.backward()
-        self.q_opt.step()
-        self.q.weights_changed()
+        q_loss = per_seed_loss(q_taken, y_q, h.loss)
+        self._step(self.q, self.q_opt, q_loss)
         losses = {"q_loss": q_loss.item() / len(reward)}
         if self.method == "dqn-embodied":
             e = self.v_vectors()[batch["protos"]]  # (N, B, d): Pi(x, a), or psi(x, a)
-            v_loss = per_seed_mse(self.v(e).squeeze(-1), y_v)
-            self.v_opt.zero_grad()
-            v_loss.backward()
-            self.v_opt.step()
-            self.v.weights_changed()
+            v_loss = per_seed_loss(self.v(e).squeeze(-1), y_v, h.loss)
+            self._step(self.v, self.v_opt, v_loss)
             losses["v_loss"] = v_loss.item() / len(reward)
         return losses
 

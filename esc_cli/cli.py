@@ -15,6 +15,7 @@ from rich.markup import escape
 from esc_cli import stopping
 from esc_cli.artifacts import EscError, abandon_open_writers, open_artifact, verify_inputs
 from esc_cli.console import console, pairs_table, report, summary_table, verify_table
+from esc_cli.protocol import expand, parse_epsilons
 from esc_cli.raybackend import check_backend, finetune_runs
 
 app = typer.Typer(
@@ -350,7 +351,7 @@ def build_set(
 def finetune(
     task: Task,
     method: Annotated[str, typer.Option(
-        help="dqn-embodied, dqn, er, dqn-vae or dqn-no-text.")],
+        help="dqn-embodied, dqn, er, dqn-vae, dqn-no-text, or random (the uniform policy).")],
     set_: Annotated[Path | None, typer.Option(
         "--set", help="A set artifact (esc build-set); needed by dqn-embodied, er, dqn-vae.")]
     = None,
@@ -359,8 +360,14 @@ def finetune(
     eval_every: Annotated[int, typer.Option(help="Env steps between greedy evaluations.")] = (
         10_000),
     eval_episodes: Annotated[int, typer.Option(help="Episodes per evaluation and seed.")] = 50,
-    eval_epsilon: Annotated[float, typer.Option(
-        help="The evaluation policy's epsilon (0: greedy, DESIGN.md's protocol).")] = 0.0,
+    eval_epsilon: Annotated[str | None, typer.Option(
+        help="The evaluation policy's epsilon (0: greedy); several, comma-separated "
+        "(0,0.05), score each policy in the same rounds. Default: the protocol's, else 0.",
+        show_default=False)] = None,
+    protocol: Annotated[str | None, typer.Option(
+        help="A named protocol (paper, ...: see the README) for the evaluation epsilon and "
+        "the DQN options; --hp and --eval-epsilon given explicitly win.",
+        show_default=False)] = None,
     seed: Annotated[int, typer.Option(help="First seed: runs use seed ... seed+seeds-1.")] = 0,
     room_size: RoomSize = None,
     boxes: Boxes = None,
@@ -392,11 +399,13 @@ def finetune(
         if not sep or not name:
             raise EscError(f"--hp {item}: expected NAME=VALUE, e.g. --hp learning_rate=1e-3")
         overrides[name.strip()] = value.strip()
+    epsilons = None if eval_epsilon is None else parse_epsilons(eval_epsilon)
+    epsilons, overrides = expand(protocol, method, epsilons, overrides)
     config = stage.FinetuneConfig(
         task=task, method=method, seeds=seeds, steps=steps, eval_every=eval_every,
         eval_episodes=eval_episodes, seed=seed, room_size=room_size, boxes=boxes,
         max_episode_steps=max_episode_steps, hyper=overrides, precision=precision,
-        eval_epsilon=eval_epsilon,
+        eval_epsilon=epsilons[0] if len(epsilons) == 1 else epsilons, protocol=protocol,
     )
     check_backend(backend, seeds_per_task)
     if backend == "ray":

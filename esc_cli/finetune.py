@@ -24,7 +24,7 @@ from __future__ import annotations
 import csv
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,7 @@ from esc_cli.agents import Agent
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, input_paths, open_artifact
 from esc_cli.console import console, progress
 from esc_cli.domains import N_ACTIONS, VIEW
+from esc_cli.evaluation import env_seed, eval_steps, random_curve_rows, score_episodes
 from esc_cli.hyper import (  # noqa: F401 - re-exported: ft.make_hyper, ft.DQNHyper, ...
     HYPER,
     V_INPUTS,
@@ -44,6 +45,7 @@ from esc_cli.hyper import (  # noqa: F401 - re-exported: ft.make_hyper, ft.DQNHy
     EmbodiedHyper,
     ERHyper,
     epsilon,
+    hyper_config,
     linear_schedule,
     make_hyper,
 )
@@ -56,7 +58,9 @@ from esc_cli.tblog import ScalarLog
 from esc_cli.text import TEXT_DIM, TextTable
 from esc_cli.vae import save_checkpoint
 
-METHODS = ("dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text")
+METHODS = ("dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text")  # the paper's five
+RANDOM = "random"  # the uniform policy: the floor every report shows
+KNOWN_METHODS = (*METHODS, RANDOM)
 NEEDS_SET = ("dqn-embodied", "er", "dqn-vae")
 CURVE_COLUMNS = ("seed", "step", "success_rate", "mean_return")
 CHECKPOINT = "checkpoint.pt"
@@ -76,12 +80,23 @@ class FinetuneConfig:
     max_episode_steps: int | None = None
     hyper: dict = field(default_factory=dict)  # overrides of the method's defaults
     precision: str = "fp32"  # the networks' matmuls: fp32, or bf16 (esc_cli.qnets)
-    # the evaluation policy's epsilon: 0 is DESIGN.md's greedy evaluation
-    eval_epsilon: float = 0.0
+    # the evaluation policy's epsilon: 0 is DESIGN.md's greedy evaluation; a tuple scores
+    # several policies in the same rounds, the first into curves.csv, each other into
+    # curves-eps<e>.csv (curves_file)
+    eval_epsilon: float | tuple[float, ...] = 0.0
+    # the --protocol name the options were expanded from: recorded in the manifest's
+    # runtime, not in the config (the id follows the values, not the name)
+    protocol: str | None = None
+
+    @property
+    def eval_epsilons(self) -> tuple[float, ...]:
+        eps = self.eval_epsilon
+        return tuple(float(e) for e in eps) if isinstance(eps, tuple | list) else (float(eps),)
 
     def validate(self) -> None:
-        if self.method not in METHODS:
-            raise EscError(f"--method {self.method}: unknown; known methods: {', '.join(METHODS)}")
+        if self.method not in KNOWN_METHODS:
+            raise EscError(f"--method {self.method}: unknown; known methods: "
+                           f"{', '.join(KNOWN_METHODS)}")
         if self.precision not in PRECISIONS:
             raise EscError(f"--precision {self.precision}: unknown; choose one of "
                            f"{', '.join(PRECISIONS)}")
@@ -91,14 +106,18 @@ class FinetuneConfig:
                                "must be at least 1")
         if self.seed < 0:
             raise EscError(f"--seed {self.seed}: must be 0 or more")
-        if not (math.isfinite(self.eval_epsilon) and 0.0 <= self.eval_epsilon <= 1.0):
-            raise EscError(f"--eval-epsilon {self.eval_epsilon}: must be a probability in "
-                           "0..1 (0: greedy)")
+        for eps in self.eval_epsilons:
+            if not (math.isfinite(eps) and 0.0 <= eps <= 1.0):
+                raise EscError(f"--eval-epsilon {eps:g}: must be a probability in 0..1 "
+                               "(0: greedy)")
+        if len(set(self.eval_epsilons)) != len(self.eval_epsilons):
+            raise EscError(f"--eval-epsilon {','.join(f'{e:g}' for e in self.eval_epsilons)}"
+                           ": each epsilon once")
 
 
-def eval_steps(steps: int, every: int) -> list[int]:
-    """Steps after which the greedy policy is evaluated: every ``every`` and the last one."""
-    return sorted({*range(every, steps + 1, every), steps})
+def curves_file(eps: float, primary: float) -> str:
+    """The file of the curve scored at ``eps`` in a run whose first epsilon is ``primary``."""
+    return "curves.csv" if eps == primary else f"curves-eps{eps:g}.csv"
 
 
 # -- pre-trained pieces --------------------------------------------------------------------
@@ -150,10 +169,6 @@ def seed_rng(seed: int, stream: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([seed, stream]))
 
 
-def env_seed(seed: int, *keys: int) -> int:
-    return int(np.random.SeedSequence([seed, *keys]).generate_state(1)[0])
-
-
 class Runner:
     """Everything one side-by-side run holds: envs, tables, replay, agent; step by step."""
 
@@ -194,6 +209,8 @@ class Runner:
         self.eval_envs = [[TaskEnv(spec) for _ in range(config.eval_episodes)] for _ in self.seeds]
         self.step = 0  # env steps done (per seed)
         self.rows: list[tuple] = []  # curve rows so far: (seed, step, success, mean return)
+        # the rows of each further evaluation epsilon (--eval-epsilon e1,e2,...)
+        self.extra_rows: dict[float, list[tuple]] = {e: [] for e in config.eval_epsilons[1:]}
         self.losses: dict[str, float] = {}
         self.episode_return = np.zeros(n)  # (N,) return of each seed's training episode so far
         self.ended_returns: list[float] = []  # returns of the episodes ended since last taken
@@ -202,7 +219,8 @@ class Runner:
     def checkpoint(self) -> dict:
         """Everything the run's future depends on, so :meth:`restore` continues it exactly
         (the exploration coins and random actions are redrawn from the seeds)."""
-        return {"step": self.step, "rows": self.rows, "losses": self.losses,
+        return {"step": self.step, "rows": self.rows, "extra_rows": self.extra_rows,
+                "losses": self.losses,
                 "agent": self.agent.state(), "replay": self.replay.state(),
                 "views": self.views.state(),
                 "texts": None if self.texts is None else self.texts.state(),
@@ -212,6 +230,7 @@ class Runner:
 
     def restore(self, saved: dict) -> None:
         self.step, self.rows, self.losses = saved["step"], saved["rows"], saved["losses"]
+        self.extra_rows = saved.get("extra_rows", self.extra_rows)
         self.agent.load_state(saved["agent"])
         self.replay.load_state(saved["replay"])
         self.views.load_state(saved["views"])
@@ -248,10 +267,11 @@ class Runner:
         next_obs = np.empty_like(self.obs)  # x' of the transitions
         obs_after = np.empty_like(self.obs)  # x of the next step (a reset view if it ended)
         next_text, text_after = [""] * n, [""] * n
-        rewards, terminated = np.zeros(n), np.zeros(n)
+        rewards, terminated, ended = np.zeros(n), np.zeros(n), np.zeros(n)
         for i, env in enumerate(self.envs):
             view, text, reward, term, trunc, _ = env.step(int(actions[i]))
             next_obs[i], next_text[i], rewards[i], terminated[i] = view, text, reward, term
+            ended[i] = term or trunc
             self.episode_return[i] += reward
             if term or trunc:
                 view, text = env.reset()
@@ -260,7 +280,7 @@ class Runner:
             obs_after[i], text_after[i] = view, text
         self.replay.add(obs=self.obs_ids, next_obs=self.views.ids(next_obs), action=actions,
                         reward=rewards, terminated=terminated, text=self.text_ids,
-                        next_text=self._text_ids(next_text))
+                        next_text=self._text_ids(next_text), ended=ended)
         self.obs, self.text = obs_after, text_after
 
     def sample(self) -> dict:
@@ -270,16 +290,25 @@ class Runner:
         rows = torch.from_numpy(np.stack([r.integers(0, total, h.batch_size)
                                           for r in self.sample_rngs]))  # (N, B)
         if self.pretrain is None:
-            b = replay.sample(rows)
+            b = self._own(rows)
             batch = {"input": agent.inputs(None, b["obs"], b["text"]),
                      "next_input": agent.inputs(None, b["next_obs"], b["next_text"])}
             if self.config.method == "dqn-embodied":
                 batch["protos"] = self.v_keys(b["obs"]).gather(
                     -1, b["action"][..., None]).squeeze(-1)  # (N, B)
                 batch["next_protos"] = self.v_keys(b["next_obs"])  # (N, B, 6)
+            if "discount" in b:
+                batch["discount"] = b["discount"]
             return {**batch, "reward": b["reward"], "terminated": b["terminated"],
                     "action": b["action"]}
         return self._sample_er(rows)
+
+    def _own(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The seeds' own transitions at ``rows`` (N, B): one-step, or with ``n_step`` > 1
+        the n-step sums and their discounts (:meth:`Replay.sample_n_step`)."""
+        if self.hyper.n_step == 1:
+            return self.replay.sample(rows)
+        return self.replay.sample_n_step(rows, self.hyper.n_step, self.hyper.gamma)
 
     def v_keys(self, rows: torch.Tensor) -> torch.Tensor:
         """Keys (..., 6) into :meth:`Agent.v_vectors` of view rows (...) for each action: the
@@ -292,7 +321,7 @@ class Runner:
         pre, replay, agent = self.pretrain, self.replay, self.agent
         m = len(pre)
         from_pre = rows < m  # (N, B): rows [0, m) are the dataset's, the rest the seed's own
-        own = replay.sample((rows - m).clamp(0, max(replay.size - 1, 0)))
+        own = self._own((rows - m).clamp(0, max(replay.size - 1, 0)))
         dataset = pre.sample(rows.clamp(max=m - 1))
         mask5 = from_pre[..., None, None, None]
 
@@ -303,47 +332,38 @@ class Runner:
         next_obs = torch.where(mask5, dataset["next_obs"], self.views.views[own["next_obs"]])
         text = pick(dataset["text"], own["text"])
         next_text = pick(dataset["next_text"], own["next_text"])
-        return {"input": agent.inputs(obs, None, text),
-                "next_input": agent.inputs(next_obs, None, next_text),
-                "reward": pick(torch.zeros(()), own["reward"]),
-                "terminated": pick(dataset["terminated"], own["terminated"]),
-                "action": pick(dataset["action"], own["action"])}
+        batch = {"input": agent.inputs(obs, None, text),
+                 "next_input": agent.inputs(next_obs, None, next_text),
+                 "reward": pick(torch.zeros(()), own["reward"]),
+                 "terminated": pick(dataset["terminated"], own["terminated"]),
+                 "action": pick(dataset["action"], own["action"])}
+        if "discount" in own:  # the dataset's samples stay one-step (their reward is 0)
+            batch["discount"] = pick(torch.full((), self.hyper.gamma), own["discount"])
+        return batch
 
     @torch.no_grad()
-    def evaluate(self, round_: int) -> tuple[np.ndarray, np.ndarray]:
-        """Success rate and mean return (N,) over each seed's K fresh episodes, greedy (or
-        epsilon-greedy with ``eval_epsilon``, from each seed's own stream for the round)."""
-        n, k, eps = len(self.seeds), self.config.eval_episodes, self.config.eval_epsilon
-        explore = [np.random.default_rng([s, 5, round_]) for s in self.seeds]  # if eps > 0
-        obs = np.zeros((n, k, VIEW, VIEW, 3), np.uint8)
-        texts = [[""] * k for _ in range(n)]
-        for i, s in enumerate(self.seeds):
-            for j, env in enumerate(self.eval_envs[i]):
-                obs[i, j], texts[i][j] = env.reset(seed=env_seed(s, 4, round_, j))
-        active = np.ones((n, k), bool)
-        success = np.zeros((n, k))
-        returns = np.zeros((n, k))
-        while active.any():
-            obs_ids = torch.from_numpy(self.views.ids(obs.reshape(-1, VIEW, VIEW, 3))).view(n, k)
-            text_ids = torch.from_numpy(self._text_ids(sum(texts, []))).view(n, k)
-            greedy = self.agent.q(self.agent.inputs(None, obs_ids, text_ids)).argmax(-1).numpy()
-            if eps > 0:  # (N, K): every episode draws at every step, ended or not
-                coin = np.stack([r.random(k) for r in explore])
-                random_action = np.stack([r.integers(0, N_ACTIONS, k) for r in explore])
-                greedy = np.where(coin < eps, random_action, greedy)
-            for i, j in zip(*np.nonzero(active), strict=True):
-                view, text, reward, term, trunc, info = self.eval_envs[i][j].step(
-                    int(greedy[i, j]))
-                obs[i, j], texts[i][j] = view, text
-                returns[i, j] += reward
-                if term or trunc:
-                    active[i, j] = False
-                    success[i, j] = info["success"]
-        return success.mean(axis=1), returns.mean(axis=1)
+    def evaluate(self, round_: int, eps: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Success rate and mean return (N,) over each seed's K fresh episodes of the round,
+        greedy or epsilon-greedy at ``eps`` (:func:`esc_cli.evaluation.score_episodes`)."""
+        n, k = len(self.seeds), self.config.eval_episodes
+
+        def greedy(views: np.ndarray, texts: list[str]) -> np.ndarray:
+            obs_ids = torch.from_numpy(self.views.ids(views.reshape(-1, VIEW, VIEW, 3)))
+            text_ids = torch.from_numpy(self._text_ids(texts))
+            inputs = self.agent.inputs(None, obs_ids.view(n, k), text_ids.view(n, k))
+            return self.agent.q(inputs).argmax(-1).numpy()  # (N, K)
+
+        return score_episodes(self.seeds, self.eval_envs, round_, eps, greedy)
 
 
 def run_config(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper) -> dict:
-    """The manifest config: every option, defaults resolved (hashed into the run's id)."""
+    """The manifest config: every option, defaults resolved (hashed into the run's id).
+
+    ``random`` records no evaluation epsilon: the uniform policy is the same at any."""
+    if config.method == RANDOM:
+        return {"method": RANDOM, "task": config.task, "task_params": spec.params(),
+                "seeds": config.seeds, "seed": config.seed, "steps": config.steps,
+                "eval_every": config.eval_every, "eval_episodes": config.eval_episodes}
     return {
         "method": config.method,
         "task": config.task,
@@ -355,10 +375,18 @@ def run_config(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper) -> dict:
         "eval_every": config.eval_every,
         "eval_episodes": config.eval_episodes,
         "precision": config.precision,
-        "hyper": asdict(hyper),
+        "hyper": hyper_config(hyper),
         # absent means 0 (greedy), so the runs made before the option keep their ids
-        **({"eval_epsilon": config.eval_epsilon} if config.eval_epsilon else {}),
+        **eval_epsilon_config(config.eval_epsilons),
     }
+
+
+def eval_epsilon_config(epsilons: tuple[float, ...]) -> dict:
+    """The run config's ``eval_epsilon``: absent for greedy alone, so the runs made before
+    the option keep their ids; one number for one epsilon; a list for several."""
+    if epsilons == (0.0,):
+        return {}
+    return {"eval_epsilon": epsilons[0] if len(epsilons) == 1 else list(epsilons)}
 
 
 def train(runner: Runner, on_eval=None, on_step=None, on_checkpoint=None
@@ -382,11 +410,14 @@ def train(runner: Runner, on_eval=None, on_step=None, on_checkpoint=None
         runner.step = global_step + 1
         if runner.step in evals:
             e0 = time.perf_counter()
-            success, returns = runner.evaluate(len(runner.rows) // len(runner.seeds))
+            round_ = len(runner.rows) // len(runner.seeds)
+            primary, *others = config.eval_epsilons
+            for eps in others:
+                runner.extra_rows[eps] += curve_rows(runner, *runner.evaluate(round_, eps))
+            success, returns = runner.evaluate(round_, primary)
             eval_seconds += time.perf_counter() - e0
             runner.eval_seconds += time.perf_counter() - e0
-            runner.rows += [(s, runner.step, float(sr), float(mr))
-                            for s, sr, mr in zip(runner.seeds, success, returns, strict=True)]
+            runner.rows += curve_rows(runner, success, returns)
             if on_eval is not None:
                 on_eval(runner.step, success, returns)
             if on_checkpoint is not None and runner.step < config.steps:
@@ -409,6 +440,12 @@ def train(runner: Runner, on_eval=None, on_step=None, on_checkpoint=None
         **{f"final_{k}": round(v, 6) for k, v in runner.losses.items()},
     }
     return runner.rows, metrics
+
+
+def curve_rows(runner: Runner, success: np.ndarray, returns: np.ndarray) -> list[tuple]:
+    """One evaluation's curve rows (seed, step, success, mean return), a row per seed."""
+    return [(s, runner.step, float(sr), float(mr))
+            for s, sr, mr in zip(runner.seeds, success, returns, strict=True)]
 
 
 def write_curves(path: Path, rows: list[tuple]) -> None:
@@ -451,9 +488,37 @@ def finetune(config: FinetuneConfig, set_path: Path | None = None, out: Path | N
                                                    "tensorboard": tensorboard})
     if (existing := writer.existing()) is not None:
         return existing, True
+    if config.method == RANDOM:
+        return _run_random(config, spec, writer, quiet), False
     with torch_threads(threads):
         return _run(config, spec, hyper, pretrained, writer, quiet, resume, on_progress,
                     tensorboard)
+
+
+def _run_random(config: FinetuneConfig, spec: TaskSpec, writer: ArtifactWriter,
+                quiet: bool) -> Artifact:
+    """``random``: the uniform policy scored in the rounds of a ``--steps`` run (no training,
+    no network, no checkpoint: it takes minutes)."""
+    seeds = [config.seed + i for i in range(config.seeds)]
+    writer.begin()
+    t0 = time.perf_counter()
+    try:
+        with progress(quiet) as bar:
+            task = bar.add_task("finetune random", total=config.steps,
+                                status=f"{config.seeds} seeds, uniform over the 6 actions")
+
+            def on_eval(step: int, success: np.ndarray) -> None:
+                bar.update(task, completed=step, status=f"success {np.mean(success):.2f}")
+
+            rows = random_curve_rows(spec, seeds, config.steps, config.eval_every,
+                                     config.eval_episodes, on_eval)
+    except BaseException:
+        writer.abandon()
+        raise
+    seconds = time.perf_counter() - t0
+    metrics = {"seconds": round(seconds, 3), "eval_seconds": round(seconds, 3),
+               "env_steps": 0}
+    return commit_run(writer, rows, None, seeds, metrics)
 
 
 def prepare_run(config: FinetuneConfig, set_path: Path | None, out: Path | None, force: bool,
@@ -462,28 +527,50 @@ def prepare_run(config: FinetuneConfig, set_path: Path | None, out: Path | None,
     config.validate()
     spec = resolve_task(config.task, config.room_size, config.boxes, config.max_episode_steps)
     hyper = make_hyper(config.method, config.hyper)
+    if config.method == RANDOM and set_path is not None:
+        console.print(f"[yellow]note:[/yellow] --method random has no network: it ignores "
+                      f"--set {set_path}", highlight=False, soft_wrap=True)
+        set_path = None
     pretrained = open_pretrained(config.method, set_path)
+    if config.protocol is not None:
+        runtime = {**runtime, "protocol": config.protocol}
     writer = ArtifactWriter("run", run_config(config, spec, hyper), inputs=pretrained.inputs,
                             out=out, force=force, runtime=runtime)
     return spec, hyper, pretrained, writer
 
 
 def commit_run(writer: ArtifactWriter, rows: list[tuple], weights: dict[str, torch.Tensor],
-               seeds: list[int], metrics: dict) -> Artifact:
-    """Write ``curves.csv`` and ``model.safetensors`` into the partial directory, then the
-    manifest: the run is complete."""
+               seeds: list[int], metrics: dict, extra_rows: dict | None = None) -> Artifact:
+    """Write ``curves.csv`` (and each further epsilon's ``curves-eps<e>.csv``) and, unless
+    ``weights`` is None (``random`` has none), ``model.safetensors`` into the partial
+    directory, then the manifest: the run is complete."""
     partial, config = writer.partial, writer.config
-    write_curves(partial / "curves.csv", rows)
-    save_file(weights, str(partial / "model.safetensors"),
-              metadata={"seeds": ",".join(map(str, seeds)), "method": config["method"]})
+    epsilons = run_epsilons(config)
+    curves = {epsilons[0]: rows, **(extra_rows or {})}
+    writer.shapes, writer.dtypes = {}, {}
+    for eps, eps_rows in curves.items():
+        name = curves_file(eps, epsilons[0])
+        write_curves(partial / name, eps_rows)
+        writer.shapes[name] = [len(eps_rows), len(CURVE_COLUMNS)]
+        writer.dtypes[name] = "csv"
+    if weights is not None:
+        save_file(weights, str(partial / "model.safetensors"),
+                  metadata={"seeds": ",".join(map(str, seeds)), "method": config["method"]})
+        writer.shapes |= {k: list(v.shape) for k, v in weights.items()}
+        writer.dtypes |= {k: str(v.dtype).removeprefix("torch.") for k, v in weights.items()}
     final = {s: sr for s, step, sr, _ in rows if step == config["steps"]}
     metrics["final_success_mean"] = round(float(np.mean(list(final.values()))), 6)
+    for eps, eps_rows in (extra_rows or {}).items():
+        final = [sr for _, step, sr, _ in eps_rows if step == config["steps"]]
+        metrics[f"final_success_mean_eps{eps:g}"] = round(float(np.mean(final)), 6)
     writer.metrics = metrics
-    writer.shapes = {"curves.csv": [len(rows), len(CURVE_COLUMNS)],
-                     **{k: list(v.shape) for k, v in weights.items()}}
-    writer.dtypes = {"curves.csv": "csv", **{k: str(v.dtype).removeprefix("torch.")
-                                             for k, v in weights.items()}}
     return writer.commit()
+
+
+def run_epsilons(config: dict) -> tuple[float, ...]:
+    """The evaluation epsilons a run config records, the curves.csv one first."""
+    eps = config.get("eval_epsilon", 0.0)
+    return tuple(float(e) for e in eps) if isinstance(eps, list) else (float(eps),)
 
 
 def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pretrained,
@@ -530,4 +617,4 @@ def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pr
             writer.abandon()  # nothing worth resuming: leave nothing
         raise  # a checkpoint stays in the partial directory for --resume
     checkpoint.unlink(missing_ok=True)
-    return commit_run(writer, rows, weights, runner.seeds, metrics), False
+    return commit_run(writer, rows, weights, runner.seeds, metrics, runner.extra_rows), False

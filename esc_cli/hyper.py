@@ -6,9 +6,20 @@ two ablations of ours (``v_input``, ``q_target_mix``) whose defaults are Algorit
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
 
 from esc_cli.artifacts import EscError
+
+
+def added(default):
+    """A field added after runs were kept: left out of the run's config (and so of its id)
+    while it holds its default, so every run made before it keeps its id."""
+    return field(default=default, metadata={"omit_default": True})
+
+
+LOSSES = ("mse", "huber")
+OBS_ENCODINGS = ("raw", "onehot")
 
 
 # -- hyperparameters: one dataclass per method ----------------------------------------------
@@ -27,6 +38,12 @@ class DQNHyper:
     end_e: float = 0.05
     exploration_fraction: float = 0.4  # of --steps (60k of 150k), epsilon decays linearly
     learning_starts: int = 1000
+    # the field's DQN options (the protocol issue); each default is the paper protocol's
+    n_step: int = added(1)  # uncorrected n-step returns, cut exactly at an episode's end
+    double: bool = added(False)  # Double DQN: a* from the online net, its value from the target
+    loss: str = added("mse")  # mse, or huber (smooth L1 with delta 1, as SB3 and Dopamine)
+    max_grad_norm: float = added(0.0)  # per seed; 0 = no clipping
+    obs_encoding: str = added("raw")  # raw: the 147 cell values; onehot: MiniGrid's one-hot
 
 
 @dataclass(frozen=True)
@@ -55,9 +72,14 @@ class EmbodiedHyper(DQNHyper):
     q_target_mix: float = 1.0  # beta: Q bootstraps beta * V_proj + (1 - beta) * max Q
 
 
+@dataclass(frozen=True)
+class RandomHyper:
+    """``random``: the uniform policy over the 6 actions; no network, no hyperparameters."""
+
+
 V_INPUTS = ("prototype", "psi")
 HYPER = {"dqn-embodied": EmbodiedHyper, "dqn": DQNHyper, "er": ERHyper,
-         "dqn-vae": DQNVAEHyper, "dqn-no-text": DQNNoTextHyper}
+         "dqn-vae": DQNVAEHyper, "dqn-no-text": DQNNoTextHyper, "random": RandomHyper}
 
 
 def make_hyper(method: str, overrides: dict | None = None):
@@ -68,10 +90,12 @@ def make_hyper(method: str, overrides: dict | None = None):
         known = {f.name: f for f in fields(cls)}
         if name not in known:
             raise EscError(f"--hp {name}: not a hyperparameter of {method}; "
-                           f"known: {', '.join(known)}")
+                           f"known: {', '.join(known) or 'none'}")
         default = getattr(hyper, name)
         try:
-            if isinstance(default, tuple):
+            if isinstance(default, bool):
+                parsed = parse_bool(value)
+            elif isinstance(default, tuple):
                 parsed = tuple(int(v) for v in str(value).split(",")) if isinstance(
                     value, str) else tuple(value)
             else:
@@ -79,8 +103,30 @@ def make_hyper(method: str, overrides: dict | None = None):
         except ValueError:
             raise EscError(f"--hp {name}={value}: expected a {type(default).__name__}") from None
         hyper = replace(hyper, **{name: parsed})
-    _check_hyper(hyper)
+    if isinstance(hyper, DQNHyper):
+        _check_hyper(hyper)
     return hyper
+
+
+def parse_bool(value) -> bool:
+    if isinstance(value, bool):
+        return value
+    text = str(value).strip().lower()
+    if text in ("1", "true", "yes", "on"):
+        return True
+    if text in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(value)
+
+
+def hyper_config(hyper: DQNHyper) -> dict:
+    """The hyperparameters as the run's config records them: every field, except the fields
+    added later (:func:`added`) that hold their default."""
+    values = asdict(hyper)
+    for f in fields(hyper):
+        if f.metadata.get("omit_default") and values[f.name] == f.default:
+            del values[f.name]
+    return values
 
 
 def _check_hyper(h: DQNHyper) -> None:
@@ -93,6 +139,15 @@ def _check_hyper(h: DQNHyper) -> None:
         raise EscError(f"--hp exploration_fraction={h.exploration_fraction}: must be in (0, 1]")
     if any(w < 1 for w in h.hidden + getattr(h, "v_hidden", ())):
         raise EscError("--hp hidden sizes must be at least 1")
+    if h.n_step < 1:
+        raise EscError(f"--hp n_step={h.n_step}: must be at least 1 (1 is the one-step target)")
+    if h.loss not in LOSSES:
+        raise EscError(f"--hp loss={h.loss}: must be one of {', '.join(LOSSES)}")
+    if not (math.isfinite(h.max_grad_norm) and h.max_grad_norm >= 0):
+        raise EscError(f"--hp max_grad_norm={h.max_grad_norm}: must be 0 (off) or more")
+    if h.obs_encoding not in OBS_ENCODINGS:
+        raise EscError(f"--hp obs_encoding={h.obs_encoding}: must be one of "
+                       f"{', '.join(OBS_ENCODINGS)}")
     if isinstance(h, EmbodiedHyper):
         if h.v_input not in V_INPUTS:
             raise EscError(f"--hp v_input={h.v_input}: must be one of {', '.join(V_INPUTS)}")

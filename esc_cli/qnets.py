@@ -126,3 +126,12 @@ class BatchedMLP(nn.Module):
 def per_seed_mse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Sum over seeds of each seed's mean squared error; pred, target (N, B)."""
     return (pred - target).square().mean(dim=1).sum()
+
+
+def per_seed_loss(pred: torch.Tensor, target: torch.Tensor, loss: str = "mse") -> torch.Tensor:
+    """Sum over seeds of each seed's mean loss: ``mse``, or ``huber`` (smooth L1, delta 1,
+    as SB3's and Dopamine's DQN); pred, target (N, B)."""
+    if loss == "huber":
+        return torch.nn.functional.smooth_l1_loss(pred, target, reduction="none").mean(
+            dim=1).sum()
+    return per_seed_mse(pred, target)

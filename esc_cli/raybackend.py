@@ -263,12 +263,16 @@ def attempts(group_out: Path) -> list[dict]:
 def merge_groups(writer, config, groups: list[Path], seconds: float, per_task: int,
                  address: str | None, session: str) -> Artifact:
     """One run artifact from the groups' runs: curves and stacked weights in seed order."""
-    from esc_cli.finetune import commit_run, read_curves
+    from esc_cli.finetune import commit_run, curves_file, read_curves, run_epsilons
 
     runs = [open_artifact(path, kind="run") for path in groups]
     rows, parts, seeds = [], [], []
+    epsilons = run_epsilons(writer.config)
+    extra_rows = {eps: [] for eps in epsilons[1:]}
     for run in runs:
         rows += read_curves(run.path / "curves.csv")
+        for eps, eps_rows in extra_rows.items():
+            eps_rows += read_curves(run.path / curves_file(eps, epsilons[0]))
         parts.append(load_file(str(run.path / "model.safetensors")))
         seeds += list(range(run.config["seed"], run.config["seed"] + run.config["seeds"]))
     weights = {name: torch.cat([part[name] for part in parts]).contiguous() for name in parts[0]}
@@ -306,7 +310,7 @@ def merge_groups(writer, config, groups: list[Path], seconds: float, per_task: i
         for extra in path.parent.glob(f"{path.name}.*"):
             extra.unlink()
     shutil.rmtree(partial / GROUPS_DIR)
-    return commit_run(writer, rows, weights, seeds, metrics)
+    return commit_run(writer, rows, weights, seeds, metrics, extra_rows)
 
 
 def finetune_runs(jobs: list[tuple], seeds_per_task: int = 16, resume: bool = False,

@@ -110,7 +110,9 @@ class Replay:
 
     FIELDS = {"obs": torch.int64, "next_obs": torch.int64, "action": torch.int64,
               "reward": torch.float32, "terminated": torch.float32, "text": torch.int64,
-              "next_text": torch.int64}
+              "next_text": torch.int64, "ended": torch.float32}
+    # what an n-step transition takes from its last step (the rest from its first)
+    LAST_STEP = ("next_obs", "next_text", "terminated")
 
     def __init__(self, n: int, capacity: int):
         self.n, self.capacity, self.size, self.pos = n, capacity, 0, 0
@@ -126,11 +128,38 @@ class Replay:
         """rows (N, B) int64 in [0, size) -> each field (N, B)."""
         return {k: v.gather(1, rows) for k, v in self.data.items()}
 
+    def sample_n_step(self, rows: torch.Tensor, n: int, gamma: float) -> dict[str, torch.Tensor]:
+        """Uncorrected n-step transitions starting at ``rows`` (N, B): each field as
+        :meth:`sample`, with ``reward`` = sum_{k<K} gamma^k r_{t+k} and ``discount`` =
+        gamma^K (N, B), where K <= n stops at the first step whose episode ended
+        (terminated or timed out: that step is summed, nothing after it) or at the newest
+        step stored. ``next_obs``, ``next_text`` and ``terminated`` are the K-th step's, so
+        a termination does not bootstrap and a time-out bootstraps from its last view."""
+        first = self.sample(rows)
+        ahead = (self.pos - 1 - rows) % self.capacity  # (N, B) steps stored after each row
+        reward = torch.zeros(rows.shape)
+        discount = torch.ones(rows.shape)  # gamma^k before step k
+        alive = torch.ones(rows.shape, dtype=torch.bool)  # the window has not ended yet
+        last = rows.clone()
+        for k in range(n):
+            index = (rows + k) % self.capacity
+            take = alive & (k <= ahead)  # (N, B): step k is part of the window
+            reward = torch.where(take, reward + discount * self.data["reward"].gather(1, index),
+                                 reward)
+            discount = torch.where(take, discount * gamma, discount)
+            last = torch.where(take, index, last)
+            alive = take & (self.data["ended"].gather(1, index) == 0)
+        out = {**first, "reward": reward, "discount": discount}
+        out.update({k: self.data[k].gather(1, last) for k in self.LAST_STEP})
+        return out
+
     def state(self) -> dict:
         return {"data": self.data, "size": self.size, "pos": self.pos}
 
     def load_state(self, state: dict) -> None:
-        self.data, self.size, self.pos = state["data"], state["size"], state["pos"]
+        self.data, self.size, self.pos = dict(state["data"]), state["size"], state["pos"]
+        if "ended" not in self.data:  # a checkpoint from before n-step returns
+            self.data["ended"] = torch.zeros_like(self.data["reward"])
 
 
 class PretrainData:

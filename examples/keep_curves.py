@@ -1,9 +1,10 @@
-"""A finished run without its weights: the manifest and curves.csv, small enough for git.
+"""A finished run without its weights: the manifest and its curves, small enough for git.
 
     python examples/keep_curves.py RUN DEST
 
 A 16-seed run's ``model.safetensors`` is 13-18 MB; its curves are 10 kB, and they are all
-``esc eval`` reads. DEST gets the run's manifest, with the same id (config and inputs are
+``esc eval`` reads (curves.csv, and curves-eps<e>.csv for each further evaluation
+epsilon). DEST gets the run's manifest, with the same id (config and inputs are
 unchanged), ``files`` and ``bytes`` listing only what was kept, and ``runtime.weights``
 false; ``esc verify DEST`` and ``esc eval --runs DEST`` accept it. This is how finished
 runs outlive a checkout whose ``artifacts/`` is not kept (docs/verdict/runs/).
@@ -29,12 +30,13 @@ def keep_curves(run_path: Path, dest: Path) -> Path:
     staging = dest.with_name(f".{dest.name}.partial")
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
-    for name in KEPT:
+    kept = [*KEPT, *(p.name for p in sorted(run.path.glob("curves-eps*.csv")))]
+    for name in kept:
         shutil.copy2(run.path / name, staging / name)
     manifest = dict(run.manifest)
     manifest["runtime"] = {**manifest.get("runtime", {}), "weights": False}
-    manifest["shapes"] = {k: v for k, v in manifest.get("shapes", {}).items() if k in KEPT}
-    manifest["dtypes"] = {k: v for k, v in manifest.get("dtypes", {}).items() if k in KEPT}
+    manifest["shapes"] = {k: v for k, v in manifest.get("shapes", {}).items() if k in kept}
+    manifest["dtypes"] = {k: v for k, v in manifest.get("dtypes", {}).items() if k in kept}
     manifest["files"] = file_list(staging)
     manifest["bytes"] = dir_bytes(staging)
     (staging / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
