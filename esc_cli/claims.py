@@ -81,5 +81,7 @@ def claims_markdown(claims: dict[str, dict]) -> list[str]:
                  f"{v['prob_improvement']['value']:.2f} [{v['prob_improvement']['ci_low']:.2f}"
                  f", {v['prob_improvement']['ci_high']:.2f}])"
                  for other, v in c["pairs"].items()]
-        rows.append(f"| {claim} | {c['verdict']} | {'; '.join(parts)} |")
+        verdict = c["verdict"] + (" (on the floor: dqn is not ahead of random)"
+                                  if c.get("on_the_floor") else "")
+        rows.append(f"| {claim} | {verdict} | {'; '.join(parts)} |")
     return rows

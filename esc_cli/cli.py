@@ -479,6 +479,9 @@ def eval_(
     seed: Annotated[int, typer.Option(help="Seed of the bootstrap resampling.")] = 0,
     min_seeds: Annotated[int, typer.Option(
         help="Seeds per method below which no verdict (ahead/behind) is given.")] = 10,
+    eval_epsilon: Annotated[float | None, typer.Option(
+        help="Read each run's curve scored at this epsilon (runs scored at several have one "
+        "each). Default: each run's first.", show_default=False)] = None,
     verify_inputs_: VerifyInputs = False,
     out: Out = None,
     force: Force = False,
@@ -489,7 +492,7 @@ def eval_(
 
     config = stage.EvalConfig(
         threshold=threshold, bootstrap_samples=bootstrap_samples, seed=seed,
-        min_seeds=min_seeds,
+        min_seeds=min_seeds, eval_epsilon=eval_epsilon,
     )
     artifact, skipped = stage.evaluate(config, list(runs or []), out=out, force=force)
     report(artifact, as_json, skipped)

@@ -33,7 +33,9 @@ from esc_cli.claims import claims_markdown, paper_claims
 from esc_cli.hyper import EmbodiedHyper
 
 METHOD = "dqn-embodied"  # the method the sentences compare against each baseline
-METHOD_ORDER = ["dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text"]  # table and plot order
+METHOD_ORDER = ["dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text", "random"]  # table order
+RANDOM = "random"  # the uniform policy: each method is judged against it (vs_random)
+BASELINE = "dqn"  # a task is "on the floor" when this method is not ahead of random
 CONFIDENCE = stats.CONFIDENCE  # two-sided bootstrap intervals
 RUN_COLUMNS = ("seed", "step", "success_rate", "mean_return")
 CURVE_COLUMNS = ("method", "step", "mean", "ci_low", "ci_high", "seeds")
@@ -41,6 +43,11 @@ FILES = ("curves.png", "profiles.png", "curves.csv", "summary.json", "summary.md
 # Hyperparameters of our ablations, with their defaults (Algorithm 2): a run that sets one
 # away from its default is labelled apart from the method itself.
 ABLATIONS = {name: getattr(EmbodiedHyper(), name) for name in ("v_input", "q_target_mix")}
+# The protocol's DQN options (esc_cli.protocol), with their defaults: a run that sets one away
+# from its default is labelled with it too, unless every run of the report sets it alike (the
+# report's shared protocol, written once in its summary instead of in every label).
+PROTOCOL_OPTIONS = {name: getattr(EmbodiedHyper(), name) for name in (
+    "n_step", "double", "loss", "max_grad_norm", "obs_encoding", "learning_starts")}
 # Run config keys that define the task: runs must agree on every one of them that is present
 # (the task's name, or its resolved spec as a dict, and the task's size options).
 TASK_KEYS = ("task", "task_params", "size", "room_size", "boxes", "max_steps",
@@ -53,6 +60,9 @@ class EvalConfig:
     bootstrap_samples: int = 2000  # B, resamples of the seeds
     seed: int = 0  # seed of the bootstrap resampling
     min_seeds: int = 10  # seeds per method below which no verdict is given
+    # which of a run's curves to read: the one scored at this epsilon (a run scored at
+    # several has one curve each); None: each run's first (curves.csv)
+    eval_epsilon: float | None = None
 
     def validate(self) -> None:
         if not (math.isfinite(self.threshold) and 0.0 <= self.threshold <= 1.0):
@@ -63,6 +73,17 @@ class EvalConfig:
             raise EscError(f"--seed {self.seed}: must be 0 or more")
         if self.min_seeds < 1:
             raise EscError(f"--min-seeds {self.min_seeds}: must be at least 1")
+        eps = self.eval_epsilon
+        if eps is not None and not (math.isfinite(eps) and 0.0 <= eps <= 1.0):
+            raise EscError(f"--eval-epsilon {eps:g}: must be a probability in 0..1")
+
+    def id_config(self) -> dict:
+        """What the report's id hashes: every field, eval_epsilon only when given (so the
+        reports made before it keep their ids)."""
+        config = asdict(self)
+        if config["eval_epsilon"] is None:
+            del config["eval_epsilon"]
+        return config
 
 
 @dataclass
@@ -78,12 +99,13 @@ class MethodCurves:
 
 
 # -- reading the runs ----------------------------------------------------------------------
-def read_run_curves(run: Artifact) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A run's curves.csv as (seeds (n,), steps (e,), success (n, e)), every value checked."""
-    path = run.path / "curves.csv"
+def read_run_curves(run: Artifact, name: str = "curves.csv"
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A run's curves file as (seeds (n,), steps (e,), success (n, e)), every value checked."""
+    path = run.path / name
     if not path.is_file():
-        raise EscError(f"{run.path}: has no curves.csv; the run artifact is damaged")
-    run.check_hash("curves.csv")
+        raise EscError(f"{run.path}: has no {name}; the run artifact is damaged")
+    run.check_hash(name)
     with path.open(newline="") as file:
         reader = csv.DictReader(file)
         missing = [c for c in RUN_COLUMNS if c not in (reader.fieldnames or [])]
@@ -138,13 +160,34 @@ def task_description(config: dict) -> str:
     return " ".join([task_name(config), *options])
 
 
-def run_label(config: dict) -> str:
-    """The run's group: its method, plus ``[name=value]`` for each ablation set away from
-    its default (for example ``dqn-embodied[v_input=psi]``)."""
+def label_options(config: dict) -> list[str]:
+    """``name=value`` for each ablation and protocol option the run sets away from its
+    default, in a fixed order."""
     hyper = config.get("hyper") or {}
-    changed = [f"{k}={hyper[k]}" for k, default in ABLATIONS.items()
-               if k in hyper and hyper[k] != default]
+    return [f"{k}={_text(hyper[k])}" for k, default in (ABLATIONS | PROTOCOL_OPTIONS).items()
+            if k in hyper and hyper[k] != default]
+
+
+def _text(value) -> str:
+    return str(value).lower() if isinstance(value, bool) else f"{value:g}" if isinstance(
+        value, float) else str(value)
+
+
+def run_label(config: dict, shared: frozenset = frozenset()) -> str:
+    """The run's group: its method, plus ``[name=value]`` for each option it sets away from
+    its default but ``shared`` (those every run of the report sets alike), for example
+    ``dqn-embodied[v_input=psi]``."""
+    changed = [o for o in label_options(config) if o not in shared]
     return config["method"] + (f"[{','.join(changed)}]" if changed else "")
+
+
+def shared_options(runs: list[Artifact]) -> frozenset:
+    """The protocol options every learning run sets alike (random has none to set)."""
+    learners = [set(label_options(r.config)) for r in runs if r.config["method"] != RANDOM]
+    if not learners:
+        return frozenset()
+    common = set.intersection(*learners)
+    return frozenset(o for o in common if o.split("=", 1)[0] in PROTOCOL_OPTIONS)
 
 
 def method_sort_key(label: str) -> tuple[int, str]:
@@ -154,8 +197,11 @@ def method_sort_key(label: str) -> tuple[int, str]:
     return rank, label
 
 
-def load_runs(paths: list[Path]) -> tuple[str, dict[str, MethodCurves]]:
-    """Open and check the run artifacts; returns the task and each method's pooled seeds."""
+def load_runs(paths: list[Path], eps: float | None = None
+              ) -> tuple[str, dict[str, MethodCurves]]:
+    """Open and check the run artifacts; returns the task and each method's pooled seeds.
+
+    ``eps``: read each run's curve scored at that epsilon (None: each run's first)."""
     if not paths:
         raise EscError("no runs given; pass one or more run artifacts: esc eval --runs RUN ...")
     runs: list[Artifact] = []
@@ -179,17 +225,20 @@ def load_runs(paths: list[Path]) -> tuple[str, dict[str, MethodCurves]]:
         )
         raise EscError(f"the runs are of {len(tasks)} different tasks ({by_task}); "
                        "eval compares the runs of one task")
-    scored = {eval_epsilon(run) for run in runs}
+    curve_files = {run.id: curve_file(run, eps) for run in runs}
+    scored = {eval_epsilon(run, eps) for run in runs} - {None}
     if len(scored) > 1:
         by_eps = "; ".join(
-            f"{eps:g}: {', '.join(str(r.path) for r in runs if eval_epsilon(r) == eps)}"
-            for eps in sorted(scored))
+            f"{e:g}: {', '.join(str(r.path) for r in runs if eval_epsilon(r, eps) == e)}"
+            for e in sorted(scored))
         raise EscError(f"the runs were scored with different --eval-epsilon ({by_eps}); "
-                       "compare runs evaluated by the same policy")
+                       "compare runs evaluated by the same policy, or pick one with "
+                       "esc eval --eval-epsilon E where each run was scored at E")
+    shared = shared_options(runs)
     methods: dict[str, MethodCurves] = {}
     for run in sorted(runs, key=lambda r: r.id):  # pooled seeds in an order that is fixed
-        seeds, steps, success = read_run_curves(run)
-        method = run_label(run.config)
+        seeds, steps, success = read_run_curves(run, curve_files[run.id])
+        method = run_label(run.config, shared)
         if method not in methods:
             methods[method] = MethodCurves(method, [run], seeds, steps, success)
             continue
@@ -225,9 +274,31 @@ def steps_to_threshold(steps: np.ndarray, mean: np.ndarray, threshold: float) ->
     return int(steps[reached[0]]) if reached.size else None
 
 
-def eval_epsilon(run: Artifact) -> float:
-    """The epsilon of the policy that scored the run (absent from its config: 0, greedy)."""
-    return float(run.config.get("eval_epsilon", 0.0))
+def run_epsilons(run: Artifact) -> tuple[float, ...]:
+    """The epsilons that scored the run, curves.csv's first (absent from its config: 0)."""
+    eps = run.config.get("eval_epsilon", 0.0)
+    return tuple(float(e) for e in eps) if isinstance(eps, list) else (float(eps),)
+
+
+def eval_epsilon(run: Artifact, eps: float | None = None) -> float | None:
+    """The epsilon of the curve read from the run: ``eps`` if given, else its first; None
+    for ``random``, whose uniform policy is the same at every epsilon."""
+    if run.config.get("method") == RANDOM:
+        return None
+    return run_epsilons(run)[0] if eps is None else eps
+
+
+def curve_file(run: Artifact, eps: float | None) -> str:
+    """The run's curves file scored at ``eps`` (None: its first, curves.csv); EscError if the
+    run was not scored there."""
+    if eps is None or run.config.get("method") == RANDOM:
+        return "curves.csv"
+    epsilons = run_epsilons(run)
+    if eps not in epsilons:
+        raise EscError(f"{run.path}: was scored at --eval-epsilon "
+                       f"{','.join(f'{e:g}' for e in epsilons)}, not at {eps:g}; pass runs "
+                       "scored there, or another --eval-epsilon")
+    return "curves.csv" if eps == epsilons[0] else f"curves-eps{eps:g}.csv"
 
 
 def eval_episodes(curves: MethodCurves) -> int | None:
@@ -300,6 +371,30 @@ def compare(method: dict, baseline: dict, improvement: dict, min_seeds: int) -> 
     return "not distinguishable"
 
 
+def against_random(methods: dict[str, MethodCurves], summaries: dict, config: EvalConfig
+                   ) -> None:
+    """Each method's ``vs_random`` verdict by eval's rule (and ``vs_random_prob_improvement``,
+    P(method > random) on final success), written into its summary; nothing without random."""
+    if RANDOM not in methods:
+        return
+    floor = methods[RANDOM].success[:, -1]
+    for name, curves in methods.items():
+        if name == RANDOM:
+            continue
+        p = stats.prob_improvement(curves.success[:, -1], floor, config.bootstrap_samples,
+                                   method_rng(config.seed, f"{name}>{RANDOM}"))
+        summaries[name]["vs_random"] = compare(summaries[name], summaries[RANDOM], p,
+                                               config.min_seeds)
+        summaries[name]["vs_random_prob_improvement"] = p
+
+
+def on_the_floor(summaries: dict) -> bool | None:
+    """Whether the task is on the floor: dqn not ahead of random (None: either is absent)."""
+    if BASELINE not in summaries or RANDOM not in summaries:
+        return None
+    return summaries[BASELINE].get("vs_random") != "ahead"
+
+
 def comparisons(summary: dict) -> dict[str, str]:
     """Baseline -> verdict of dqn-embodied against it (empty without dqn-embodied)."""
     methods = summary["methods"]
@@ -365,6 +460,27 @@ def comparison_sentences(summary: dict) -> list[str]:
     return sentences
 
 
+def random_sentences(summary: dict) -> list[str]:
+    """The floor: each method against the uniform random policy, by the same rule."""
+    methods = summary["methods"]
+    judged = {m: s for m, s in methods.items() if "vs_random" in s}
+    if not judged:
+        return []
+    r = methods[RANDOM]
+    lines = ["", f"Against the uniform random policy (random: final success "
+             f"{r['final_success']:.3f} {_interval(r['ci_low'], r['ci_high'])}), by the same "
+             "rule:", ""]
+    for m, s in judged.items():
+        p = s["vs_random_prob_improvement"]
+        lines.append(f"- {m}: {s['vs_random']} (final success {s['final_success']:.3f}, "
+                     f"P({m} > random) = {p['value']:.2f} "
+                     f"{_interval(p['ci_low'], p['ci_high'])})")
+    if summary.get("on_the_floor"):
+        lines += ["", f"On the floor: {BASELINE} is not ahead of random here, so no claim "
+                  "about this task can be judged (the claims below are marked)."]
+    return lines
+
+
 def summary_markdown(summary: dict) -> str:
     """summary.md: a title, the table, the verdict rule, and the comparison sentences."""
     pct = round(100 * summary.get("confidence", CONFIDENCE))
@@ -391,6 +507,9 @@ def summary_markdown(summary: dict) -> str:
     lines += [(f"Success is scored by an epsilon-greedy policy, epsilon = {eps:g} "
                "(--eval-epsilon), not greedily." if eps else
                "Success is scored by the greedy policy (epsilon = 0)."), ""]
+    if summary.get("shared_options"):
+        lines += ["Every learning run shares these options (left out of the labels): "
+                  + ", ".join(summary["shared_options"]) + ".", ""]
     if noise:
         lines += ["Mean binomial standard error of one seed's final success rate (the noise "
                   "inside each curve point): " + ", ".join(noise) + ".", ""]
@@ -399,6 +518,7 @@ def summary_markdown(summary: dict) -> str:
         ends = ", ".join(f"{m} {s['final_step']:,}" for m, s in summary["methods"].items())
         lines += [f"Note: the methods end at different steps ({ends}).", ""]
     lines += [f"- {sentence}" for sentence in comparison_sentences(summary)]
+    lines += random_sentences(summary)
     claims = claims_markdown(summary.get("claims", {}))
     if claims:
         lines += ["", "The paper's claims about its comparison, each by the same rule "
@@ -523,15 +643,18 @@ def evaluate(
 ) -> tuple[Artifact, bool]:
     """Run the stage; returns the report artifact and whether it already existed (skipped)."""
     config.validate()
-    task, methods = load_runs(run_paths)
-    writer = ArtifactWriter("report", asdict(config), inputs=input_names(methods), out=out,
-                            force=force)
+    task, methods = load_runs(run_paths, config.eval_epsilon)
+    writer = ArtifactWriter("report", config.id_config(), inputs=input_names(methods),
+                            out=out, force=force)
     existing = writer.existing()
     if existing is not None:
         return existing, True
     method_summaries = {m: summarize_method(c, config) for m, c in methods.items()}
     if METHOD in method_summaries:
         method_summaries[METHOD]["prob_improvement"] = improvement(methods, config)
+    against_random(methods, method_summaries, config)
+    runs = [run for curves in methods.values() for run in curves.runs]
+    scored = {eval_epsilon(run, config.eval_epsilon) for run in runs} - {None}
     summary = {
         "task": task,
         "threshold": config.threshold,
@@ -539,14 +662,18 @@ def evaluate(
         "bootstrap_samples": config.bootstrap_samples,
         "seed": config.seed,
         "min_seeds": config.min_seeds,
-        "eval_epsilon": eval_epsilon(next(iter(methods.values())).runs[0]),
+        "eval_epsilon": scored.pop() if scored else 1.0,
+        "shared_options": sorted(shared_options(runs)),
         "methods": method_summaries,
+        "on_the_floor": on_the_floor(method_summaries),
     }
     summary["comparisons"] = comparisons(summary)
     summary["claims"] = paper_claims(
         {m: c.success[:, -1] for m, c in methods.items()}, method_summaries,
         config.bootstrap_samples, lambda name: method_rng(config.seed, name), compare,
         config.min_seeds)
+    for claim in summary["claims"].values():
+        claim["on_the_floor"] = bool(summary["on_the_floor"])
     partial = writer.begin()
     rows = write_curves_csv(partial / "curves.csv", methods)
     plot_curves(partial / "curves.png", task, methods, config.threshold)

@@ -345,3 +345,47 @@ def test_random_with_a_set_says_it_ignores_it(tmp_path, tiny_set):
     assert len(notes) == 1
     manifest = json.loads((tmp_path / "r/manifest.json").read_text())
     assert manifest["inputs"] == {}
+
+
+# -- eval: random as a row, vs_random, the floor, --eval-epsilon -----------------------------
+def test_eval_judges_every_method_against_random(tmp_path):
+    import subprocess
+    import sys
+
+    dqn, _ = ft.finetune(small("dqn", seeds=3, eval_epsilon=(0.0, 0.5)), out=tmp_path / "dqn",
+                         quiet=True, tensorboard=False)
+    rnd, _ = ft.finetune(small("random", seeds=3), out=tmp_path / "random", quiet=True)
+    kept = tmp_path / "kept-dqn"
+    subprocess.run([sys.executable, str(ROOT / "examples/keep_curves.py"), str(dqn.path),
+                    str(kept)], check=True, capture_output=True)
+    assert (kept / "curves-eps0.5.csv").is_file()
+    cli = CliRunner()
+    result = cli.invoke(app, ["eval", "--runs", str(kept), str(rnd.path), "--eval-epsilon",
+                              "0.5", "--min-seeds", "2", "--out", str(tmp_path / "report")])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "report/summary.json").read_text())
+    assert summary["eval_epsilon"] == 0.5 and set(summary["methods"]) == {"dqn", "random"}
+    assert summary["methods"]["dqn"]["vs_random"] in ("ahead", "behind", "not distinguishable")
+    assert summary["on_the_floor"] == (summary["methods"]["dqn"]["vs_random"] != "ahead")
+    assert "Against the uniform random policy" in result.output
+    half = [float(r["success_rate"]) for r in read_rows(dqn.path / "curves-eps0.5.csv")]
+    assert summary["methods"]["dqn"]["final_success"] == pytest.approx(np.mean(half[-3:]))
+    # a run that was never scored at the epsilon asked for is refused in one line
+    refused = cli.invoke(app, ["eval", "--runs", str(kept), "--eval-epsilon", "0.3",
+                               "--out", str(tmp_path / "no")])
+    assert refused.exit_code == 2 and "not at 0.3" in refused.output
+    assert not (tmp_path / "no").exists()
+
+
+def test_protocol_options_label_runs_apart_unless_shared(tmp_path):
+    from esc_cli.report import load_runs
+
+    plain, _ = ft.finetune(small("dqn", seeds=1), out=tmp_path / "a", quiet=True,
+                           tensorboard=False)
+    three, _ = ft.finetune(small("dqn", seeds=1, hyper={"n_step": 3}), out=tmp_path / "b",
+                           quiet=True, tensorboard=False)
+    _, methods = load_runs([plain.path, three.path])
+    assert set(methods) == {"dqn", "dqn[n_step=3]"}
+    rnd, _ = ft.finetune(small("random", seeds=1), out=tmp_path / "r", quiet=True)
+    _, methods = load_runs([three.path, rnd.path])  # shared by every learner: not a label
+    assert set(methods) == {"dqn", "random"}
