@@ -121,8 +121,16 @@ export_app = typer.Typer(help="Write esc artifacts in other tools' formats.",
                          no_args_is_help=True)
 import_app = typer.Typer(help="Turn other tools' datasets into esc artifacts.",
                          no_args_is_help=True)
+study_app = typer.Typer(help="A comparison (tasks × arms × seeds) declared in one TOML file: "
+                        "run what is missing, see its state, report it.",
+                        no_args_is_help=True)
 app.add_typer(export_app, name="export")
 app.add_typer(import_app, name="import")
+app.add_typer(study_app, name="study")
+StudyFile = Annotated[Path, typer.Argument(help="A study file (TOML; see the README, "
+                                           "\"Studies\").", show_default=False)]
+Only = Annotated[list[str] | None, typer.Option(
+    help="Only this run, TASK/ARM (repeatable; shell patterns: goal/*).", show_default=False)]
 
 
 @app.command()
@@ -575,6 +583,76 @@ def pipeline(
     stage.pipeline(scale, task=task, out=out, workers=workers or os.cpu_count() or 1,
                    device=device, tensorboard=tensorboard, backend=backend,
                    ray_address=ray_address)
+
+
+@study_app.command("run")
+@user_errors
+def study_run(
+    file: StudyFile,
+    backend: Backend = "local",
+    ray_address: RayAddress = None,
+    workers: Annotated[int, typer.Option(help="Runs trained at once on this machine (0: all "
+                                         "cores); with --backend ray, a local Ray's CPUs.")]
+    = 0,
+    only: Only = None,
+    dry_run: Annotated[bool, typer.Option(
+        "--dry-run", help="Print the grid, each run's state and the time left; run nothing.")]
+    = False,
+    seeds_per_task: Annotated[int, typer.Option(
+        help="--backend ray: seeds trained side by side in one Ray task.")] = 16,
+    tensorboard: Tensorboard = True,
+) -> None:
+    """Run every run of the study that is not complete (resuming interrupted ones), keep each
+    as it finishes, then print the grid."""
+    from esc_cli import study as stage
+    from esc_cli.studyfile import load_study
+
+    study = load_study(file)
+    rows = stage.run(study, backend=backend, address=ray_address,
+                     workers=workers or os.cpu_count() or 1, only=only, dry_run=dry_run,
+                     seeds_per_task=seeds_per_task, tensorboard=tensorboard)
+    if not dry_run:
+        stage.print_grid(study, rows)
+
+
+@study_app.command("status")
+@user_errors
+def study_status(
+    file: StudyFile,
+    only: Only = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print {\"runs\": [{task, arm, id, "
+                                          "state, path}, ...]} on stdout.")] = False,
+) -> None:
+    """The study's grid: each run's id and state (complete, partial, missing); runs nothing."""
+    from esc_cli import study as stage
+    from esc_cli.studyfile import load_study
+
+    study = load_study(file)
+    rows = stage.status(study, only)
+    if as_json:
+        sys.stdout.write(json.dumps({"runs": [r.as_json() for r in rows]}, indent=2) + "\n")
+    else:
+        stage.print_grid(study, rows)
+
+
+@study_app.command("report")
+@user_errors
+def study_report(
+    file: StudyFile,
+    out: Annotated[Path | None, typer.Option(
+        help="Where the reports go: DIR/<task>/ and DIR/study.{md,json,png} (default: the "
+             "study's dir).")] = None,
+) -> None:
+    """esc eval's report per task over the complete runs, and study.md / study.json /
+    study.png across the tasks."""
+    from esc_cli.studyfile import load_study
+    from esc_cli.studyreport import report as run_report
+
+    study = load_study(file)
+    run_report(study, out)
+    target = out if out is not None else study.dir
+    console.print((target / "study.md").read_text(), markup=False, highlight=False,
+                  soft_wrap=True)
 
 
 def main() -> None:
