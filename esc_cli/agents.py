@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
 
 from esc_cli.domains import N_ACTIONS, VIEW
+from esc_cli.hyper import annealed
 from esc_cli.qnets import BatchedMLP, per_seed_loss
 from esc_cli.tables import ViewTable
 from esc_cli.text import TEXT_DIM, TextTable
@@ -58,6 +59,8 @@ def embodied_q_target(reward, terminated, q_next, next_protos, v_of_proto, gamma
     (exactly: the mix is not computed), 0 is DQN's target (exactly). With ``best`` (Double
     DQN) a* is the online net's argmax, and the mix's DQN part Q_target(x', a*).
     """
+    if mix == 0.0:  # DQN's target, bit for bit (the annealed mix past its end)
+        return dqn_target(reward, terminated, q_next, gamma, best)
     if best is None:
         best = q_next.argmax(dim=-1, keepdim=True)  # (..., 1): a* = argmax_a' Q_target(x', a')
     e_next = next_protos.gather(-1, best).squeeze(-1)  # (...): Pi(x', a*)
@@ -70,6 +73,27 @@ def embodied_q_target(reward, terminated, q_next, next_protos, v_of_proto, gamma
 def embodied_v_target(reward, terminated, q_next, gamma, best=None):
     """V_proj's target r + gamma * max_a' Q_target(x', a') (the DQN target)."""
     return dqn_target(reward, terminated, q_next, gamma, best)
+
+
+def shaping_term(terminated, phi, phi_next, gamma):
+    """F = gamma * Phi(x') - Phi(x), with Phi(x') = 0 at a termination (N, B): potential-based
+    shaping (Ng et al. 1999), so the optimal policy is unchanged; with n-step returns gamma is
+    gamma^k and x' is x_{t+k}, and F still telescopes along an episode."""
+    return gamma * (1.0 - terminated) * phi_next - phi
+
+
+def shaped_q_target(reward, terminated, q_next, phi, phi_next, gamma, best=None):
+    """``v_role=shaping`` (ours): Q's target is DQN's plus F = gamma Phi(x') - Phi(x)."""
+    return (dqn_target(reward, terminated, q_next, gamma, best)
+            + shaping_term(terminated, phi, phi_next, gamma))
+
+
+def shaped_v_target(reward, terminated, q_next, phi_next, gamma, best=None):
+    """``v_role=shaping``: V_proj's target r + gamma (max_a' Q_target(x', a') + Phi(x')).
+
+    Q learns the shaped value Q(x, a) - Phi(x), so Phi(x') is added back: V_proj goes on
+    learning the task's own value over prototypes, not the shaped one."""
+    return reward + gamma * (1.0 - terminated) * (bootstrap_value(q_next, best) + phi_next)
 
 
 # -- observation encodings -----------------------------------------------------------------
@@ -159,11 +183,18 @@ class Agent:
             self.v_target.load_state_dict(self.v.state_dict())
             self.v_target.weights_changed()
 
-    def targets(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def potential(self, keys: torch.Tensor) -> torch.Tensor:
+        """Phi(x) = max_a V_proj_target(Pi(x, a)) from the keys (N, B, 6) of x's 6 pairs."""
+        n, b, _ = keys.shape
+        values = self.v_target(self.v_vectors()[keys].reshape(n, b * N_ACTIONS, -1))
+        return values.view(n, b, N_ACTIONS).max(dim=-1).values  # (N, B)
+
+    def targets(self, batch: dict, step: int = 0) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Q's target and (dqn-embodied) V_proj's, (N, B) each, from the target nets.
 
         ``batch["reward"]`` is the (n-step) reward sum and ``batch["discount"]``, when
-        present, its bootstrap discount gamma^k (N, B); without it, gamma."""
+        present, its bootstrap discount gamma^k (N, B); without it, gamma. ``step`` is the
+        env step, for the annealed mix (``q_target_mix_steps``)."""
         h = self.hyper
         reward, terminated = batch["reward"], batch["terminated"]
         gamma = batch.get("discount", h.gamma)
@@ -171,11 +202,20 @@ class Agent:
         best = None
         if h.double:  # a* from the online net, its value from the target net
             best = self.q(batch["next_input"]).argmax(dim=-1, keepdim=True)  # (N, B, 1)
-        if self.method == "dqn-embodied":
-            y_q = embodied_q_target(reward, terminated, q_next, batch["next_protos"],
-                                    self.v_target_of_proto, gamma, h.q_target_mix, best)
-            return y_q, embodied_v_target(reward, terminated, q_next, gamma, best)
-        return dqn_target(reward, terminated, q_next, gamma, best), None
+        if self.method != "dqn-embodied":
+            return dqn_target(reward, terminated, q_next, gamma, best), None
+        if h.v_role == "shaping":
+            phi, phi_next = self.potential(batch["protos_all"]), self.potential(
+                batch["next_protos"])
+            return (shaped_q_target(reward, terminated, q_next, phi, phi_next, gamma, best),
+                    shaped_v_target(reward, terminated, q_next, phi_next, gamma, best))
+        v_of_proto = self.v_target_of_proto
+        if h.v_role == "none":  # the control: V_proj's term replaced by 0
+            v_of_proto = lambda keys: torch.zeros(keys.shape)  # noqa: E731
+        mix = annealed(h.q_target_mix, h.q_target_mix_steps, step)
+        y_q = embodied_q_target(reward, terminated, q_next, batch["next_protos"], v_of_proto,
+                                gamma, mix, best)
+        return y_q, embodied_v_target(reward, terminated, q_next, gamma, best)
 
     def _step(self, net, opt, loss) -> None:
         opt.zero_grad()
@@ -185,12 +225,12 @@ class Agent:
         opt.step()
         net.weights_changed()
 
-    def update(self, batch: dict) -> dict[str, float]:
+    def update(self, batch: dict, step: int = 0) -> dict[str, float]:
         """One iteration: both targets from the target nets, then Q's step, then V_proj's."""
         h = self.hyper
         reward, action = batch["reward"], batch["action"]
         with torch.no_grad():
-            y_q, y_v = self.targets(batch)
+            y_q, y_v = self.targets(batch, step)
         q_taken = self.q(batch["input"]).gather(-1, action[..., None]).squeeze(-1)  # (N, B)
         q_loss = per_seed_loss(q_taken, y_q, h.loss)
         self._step(self.q, self.q_opt, q_loss)

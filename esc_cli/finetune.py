@@ -33,6 +33,7 @@ from safetensors.torch import save_file
 
 from esc_cli.agents import Agent
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, input_paths, open_artifact
+from esc_cli.bonus import CountBonus
 from esc_cli.console import console, progress
 from esc_cli.domains import N_ACTIONS, VIEW
 from esc_cli.evaluation import env_seed, eval_steps, random_curve_rows, score_episodes
@@ -48,6 +49,7 @@ from esc_cli.hyper import (  # noqa: F401 - re-exported: ft.make_hyper, ft.DQNHy
     hyper_config,
     linear_schedule,
     make_hyper,
+    needs_counts_set,
 )
 from esc_cli.networks import torch_threads
 from esc_cli.qnets import PRECISIONS
@@ -132,10 +134,16 @@ class Pretrained:
     dataset: Artifact | None = None
 
 
-def open_pretrained(method: str, set_path: Path | None) -> Pretrained:
-    """Check and open what ``method`` needs; EscError (nothing written) on any problem."""
-    if method not in NEEDS_SET:
+def open_pretrained(method: str, set_path: Path | None, hyper=None) -> Pretrained:
+    """Check and open what ``method`` (with ``hyper``) needs; EscError (nothing written) on
+    any problem. A count bonus over prototypes (or as many random groups) needs the set's
+    sf and prototypes whatever the method."""
+    counts = needs_counts_set(hyper)
+    if method not in NEEDS_SET and not counts:
         return Pretrained()
+    if set_path is None and method not in NEEDS_SET:
+        raise EscError(f"--hp bonus_over={hyper.bonus_over} needs --set: the set whose "
+                       "prototypes the bonus counts over (bonus_over=view needs none)")
     if set_path is None:
         raise EscError(f"--method {method} needs --set: the path of a set artifact "
                        "(esc build-set); the sf, vae and dataset are found through it")
@@ -146,7 +154,7 @@ def open_pretrained(method: str, set_path: Path | None) -> Pretrained:
         console.print(f"[yellow]note:[/yellow] the set's dataset ({dataset_ref['id'][:12]}) is "
                       f"not here; {method} does not need it (er does)", highlight=False,
                       soft_wrap=True)
-    if method == "dqn-embodied":
+    if method == "dqn-embodied" or counts:
         from esc_cli.embodied_set import load_set
         from esc_cli.projection import Projection
         from esc_cli.sf import load_sf
@@ -154,7 +162,12 @@ def open_pretrained(method: str, set_path: Path | None) -> Pretrained:
         prototypes, _ = load_set(set_art)
         sf = load_sf(sf_art, "cpu").eval()
         projection = Projection(torch.as_tensor(prototypes, dtype=torch.float32))
-        return Pretrained({"set": set_art, "sf": sf_art}, sf=sf, projection=projection)
+        pieces = Pretrained({"set": set_art, "sf": sf_art}, sf=sf, projection=projection)
+        if method not in NEEDS_SET or method == "dqn-embodied":
+            return pieces
+        other = open_pretrained(method, set_path)  # er's dataset, dqn-vae's vae, besides
+        return Pretrained({**other.inputs, **pieces.inputs}, vae=other.vae, sf=sf,
+                          projection=projection, dataset=other.dataset)
     if method == "dqn-vae":
         from esc_cli.vae import load_vae
 
@@ -185,6 +198,13 @@ class Runner:
             features["psi"] = pretrained.sf  # (B, 6, d): V_proj's input is psi itself
         elif method == "dqn-embodied":
             features["protos"] = sf_projector(pretrained.sf, pretrained.projection)
+        if needs_counts_set(hyper) and hyper.bonus_over == "prototype":
+            features["protos"] = sf_projector(pretrained.sf, pretrained.projection)
+        self.bonus = None
+        if hyper.bonus > 0:  # a variant of ours: the count bonus (esc_cli.bonus)
+            groups = (len(pretrained.projection.prototypes) if needs_counts_set(hyper)
+                      else None)
+            self.bonus = CountBonus(hyper, self.seeds, groups)
         self.views = ViewTable(features)
         self.texts = None if method == "dqn-no-text" else TextTable()
         self.envs = [TaskEnv(spec) for _ in range(n)]
@@ -213,6 +233,7 @@ class Runner:
         self.extra_rows: dict[float, list[tuple]] = {e: [] for e in config.eval_epsilons[1:]}
         self.losses: dict[str, float] = {}
         self.episode_return = np.zeros(n)  # (N,) return of each seed's training episode so far
+        self.ended_bonus: list[int] = []  # seeds whose episode ended at this step
         self.ended_returns: list[float] = []  # returns of the episodes ended since last taken
         self.eval_seconds = 0.0  # spent evaluating, all told
 
@@ -226,7 +247,8 @@ class Runner:
                 "texts": None if self.texts is None else self.texts.state(),
                 "sample_rngs": [r.bit_generator.state for r in self.sample_rngs],
                 "envs": [env.snapshot() for env in self.envs],
-                "episode_return": self.episode_return.copy()}
+                "episode_return": self.episode_return.copy(),
+                "bonus": None if self.bonus is None else self.bonus.state()}
 
     def restore(self, saved: dict) -> None:
         self.step, self.rows, self.losses = saved["step"], saved["rows"], saved["losses"]
@@ -241,6 +263,8 @@ class Runner:
         current = [env.restore(snap) for env, snap in zip(self.envs, saved["envs"],
                                                              strict=True)]
         self.episode_return = saved.get("episode_return", np.zeros(len(self.envs))).copy()
+        if self.bonus is not None:
+            self.bonus.load_state(saved["bonus"])
         self.obs = np.stack([view for view, _ in current])
         self.text = [text for _, text in current]
 
@@ -274,14 +298,30 @@ class Runner:
             ended[i] = term or trunc
             self.episode_return[i] += reward
             if term or trunc:
+                self.ended_bonus.append(i)
                 view, text = env.reset()
                 self.ended_returns.append(float(self.episode_return[i]))
                 self.episode_return[i] = 0.0
             obs_after[i], text_after[i] = view, text
+        if self.bonus is not None:  # training reward only: evaluation never sees it
+            rewards = rewards + self.bonus_rewards(actions)
+        self.ended_bonus = []
         self.replay.add(obs=self.obs_ids, next_obs=self.views.ids(next_obs), action=actions,
                         reward=rewards, terminated=terminated, text=self.text_ids,
                         next_text=self._text_ids(next_text), ended=ended)
         self.obs, self.text = obs_after, text_after
+
+    def bonus_rewards(self, actions: np.ndarray) -> np.ndarray:
+        """The count bonus (N,) of this step's transitions (x, a); then the counts of the
+        seeds whose episode just ended restart, if ``bonus_scope=episode``."""
+        protos = self.views.values.get("protos")
+        keys = [self.bonus.key(i, self.obs[i], int(self.obs_ids[i]),
+                               None if protos is None else protos[self.obs_ids[i]].numpy(),
+                               int(actions[i])) for i in range(len(self.seeds))]
+        bonus = self.bonus.rewards(self.step, keys)
+        for i in self.ended_bonus:
+            self.bonus.episode_ended(i)
+        return bonus
 
     def sample(self) -> dict:
         """One batch (N, B) per seed from its own replay (er: plus the whole dataset)."""
@@ -297,6 +337,8 @@ class Runner:
                 batch["protos"] = self.v_keys(b["obs"]).gather(
                     -1, b["action"][..., None]).squeeze(-1)  # (N, B)
                 batch["next_protos"] = self.v_keys(b["next_obs"])  # (N, B, 6)
+                if self.hyper.v_role == "shaping":  # Phi(x) needs all 6 pairs of x
+                    batch["protos_all"] = self.v_keys(b["obs"])  # (N, B, 6)
             if "discount" in b:
                 batch["discount"] = b["discount"]
             return {**batch, "reward": b["reward"], "terminated": b["terminated"],
@@ -404,7 +446,7 @@ def train(runner: Runner, on_eval=None, on_step=None, on_checkpoint=None
         actions = runner.act(global_step)
         runner.env_step(actions)
         if global_step >= hyper.learning_starts and global_step % hyper.train_frequency == 0:
-            runner.losses = agent.update(runner.sample())
+            runner.losses = agent.update(runner.sample(), global_step)
         if global_step % hyper.target_network_frequency == 0:
             agent.sync_targets()
         runner.step = global_step + 1
@@ -531,7 +573,7 @@ def prepare_run(config: FinetuneConfig, set_path: Path | None, out: Path | None,
         console.print(f"[yellow]note:[/yellow] --method random has no network: it ignores "
                       f"--set {set_path}", highlight=False, soft_wrap=True)
         set_path = None
-    pretrained = open_pretrained(config.method, set_path)
+    pretrained = open_pretrained(config.method, set_path, hyper)
     if config.protocol is not None:
         runtime = {**runtime, "protocol": config.protocol}
     writer = ArtifactWriter("run", run_config(config, spec, hyper), inputs=pretrained.inputs,

@@ -20,6 +20,12 @@ def added(default):
 
 LOSSES = ("mse", "huber")
 OBS_ENCODINGS = ("raw", "onehot")
+V_ROLES = ("bootstrap", "shaping", "none")
+BONUS_OVER = ("prototype", "random", "view")  # prototype and random need --set
+BONUS_SCOPES = ("run", "episode")
+# the variants of ours (issue 23): their fields, labelled "ours" wherever they are set
+VARIANT_FIELDS = ("q_target_mix_steps", "v_role", "bonus", "bonus_steps", "bonus_over",
+                  "bonus_scope")
 
 
 # -- hyperparameters: one dataclass per method ----------------------------------------------
@@ -44,6 +50,12 @@ class DQNHyper:
     loss: str = added("mse")  # mse, or huber (smooth L1 with delta 1, as SB3 and Dopamine)
     max_grad_norm: float = added(0.0)  # per seed; 0 = no clipping
     obs_encoding: str = added("raw")  # raw: the 147 cell values; onehot: MiniGrid's one-hot
+    # a variant of ours, for every method: a count bonus kappa_t / sqrt(1 + N(key)) added to
+    # the training reward (evaluation never sees it); 0 = off
+    bonus: float = added(0.0)  # kappa
+    bonus_steps: int = added(0)  # kappa falls linearly to 0 by this env step (0: constant)
+    bonus_over: str = added("prototype")  # what N counts: prototype, random or view
+    bonus_scope: str = added("run")  # N over the whole run, or restarted every episode
 
 
 @dataclass(frozen=True)
@@ -70,6 +82,9 @@ class EmbodiedHyper(DQNHyper):
     # ablations (ours, not the paper's); the defaults are Algorithm 2 exactly
     v_input: str = "prototype"  # V_proj's input: Pi(x, a) (prototype) or psi(x, a) itself
     q_target_mix: float = 1.0  # beta: Q bootstraps beta * V_proj + (1 - beta) * max Q
+    # variants of ours (the defaults are Algorithm 2 exactly)
+    q_target_mix_steps: int = added(0)  # beta falls linearly to 0 by this step (0: constant)
+    v_role: str = added("bootstrap")  # where V_proj enters Q's target: bootstrap, shaping, none
 
 
 @dataclass(frozen=True)
@@ -148,12 +163,41 @@ def _check_hyper(h: DQNHyper) -> None:
     if h.obs_encoding not in OBS_ENCODINGS:
         raise EscError(f"--hp obs_encoding={h.obs_encoding}: must be one of "
                        f"{', '.join(OBS_ENCODINGS)}")
+    for name in ("bonus", "bonus_steps"):
+        value = getattr(h, name)
+        if not (math.isfinite(value) and value >= 0):
+            raise EscError(f"--hp {name}={value}: must be 0 (off) or more")
+    if h.bonus_over not in BONUS_OVER:
+        raise EscError(f"--hp bonus_over={h.bonus_over}: must be one of {', '.join(BONUS_OVER)}")
+    if h.bonus_scope not in BONUS_SCOPES:
+        raise EscError(f"--hp bonus_scope={h.bonus_scope}: must be one of "
+                       f"{', '.join(BONUS_SCOPES)}")
     if isinstance(h, EmbodiedHyper):
+        if h.q_target_mix_steps < 0:
+            raise EscError(f"--hp q_target_mix_steps={h.q_target_mix_steps}: must be 0 "
+                           "(constant beta) or more")
+        if h.v_role not in V_ROLES:
+            raise EscError(f"--hp v_role={h.v_role}: must be one of {', '.join(V_ROLES)}")
+        if h.v_role == "shaping" and (h.q_target_mix != 1.0 or h.q_target_mix_steps):
+            raise EscError("--hp v_role=shaping: Q's target is DQN's plus the shaping term, "
+                           "so q_target_mix and q_target_mix_steps do not apply")
         if h.v_input not in V_INPUTS:
             raise EscError(f"--hp v_input={h.v_input}: must be one of {', '.join(V_INPUTS)}")
         if not 0.0 <= h.q_target_mix <= 1.0:
             raise EscError(f"--hp q_target_mix={h.q_target_mix}: must be in [0, 1] (1 is "
                            "Algorithm 2, 0 is DQN's target)")
+
+
+def needs_counts_set(h) -> bool:
+    """The bonus counts over the set's prototypes (or as many random groups): it needs --set."""
+    return getattr(h, "bonus", 0.0) > 0 and h.bonus_over in ("prototype", "random")
+
+
+def annealed(start: float, steps: int, t: int) -> float:
+    """``start`` falling linearly to 0 by env step ``steps`` (0 ``steps``: constant)."""
+    if steps == 0:
+        return start
+    return start * max(0.0, 1.0 - t / steps)
 
 
 def linear_schedule(start_e: float, end_e: float, duration: int, t: int) -> float:

@@ -30,7 +30,7 @@ import numpy as np
 from esc_cli import stats
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
 from esc_cli.claims import claims_markdown, paper_claims
-from esc_cli.hyper import EmbodiedHyper
+from esc_cli.hyper import VARIANT_FIELDS, EmbodiedHyper
 
 METHOD = "dqn-embodied"  # the method the sentences compare against each baseline
 METHOD_ORDER = ["dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text", "random"]  # table order
@@ -48,6 +48,9 @@ ABLATIONS = {name: getattr(EmbodiedHyper(), name) for name in ("v_input", "q_tar
 # report's shared protocol, written once in its summary instead of in every label).
 PROTOCOL_OPTIONS = {name: getattr(EmbodiedHyper(), name) for name in (
     "n_step", "double", "loss", "max_grad_norm", "obs_encoding", "learning_starts")}
+# The variants of ours (issue 23), labelled like the ablations and marked "ours" in reports.
+VARIANTS = {name: getattr(EmbodiedHyper(), name) for name in VARIANT_FIELDS}
+OURS = (*ABLATIONS, *VARIANTS)
 # Run config keys that define the task: runs must agree on every one of them that is present
 # (the task's name, or its resolved spec as a dict, and the task's size options).
 TASK_KEYS = ("task", "task_params", "size", "room_size", "boxes", "max_steps",
@@ -164,8 +167,14 @@ def label_options(config: dict) -> list[str]:
     """``name=value`` for each ablation and protocol option the run sets away from its
     default, in a fixed order."""
     hyper = config.get("hyper") or {}
-    return [f"{k}={_text(hyper[k])}" for k, default in (ABLATIONS | PROTOCOL_OPTIONS).items()
+    options = ABLATIONS | VARIANTS | PROTOCOL_OPTIONS
+    return [f"{k}={_text(hyper[k])}" for k, default in options.items()
             if k in hyper and hyper[k] != default]
+
+
+def is_ours(label: str) -> bool:
+    """A label of one of our ablations or variants (never the paper's method)."""
+    return any(f"{name}=" in label for name in OURS)
 
 
 def _text(value) -> str:
@@ -341,6 +350,7 @@ def summarize_method(curves: MethodCurves, config: EvalConfig) -> dict:
         "eval_episodes": episodes,
         "binomial_se_final": None if episodes is None else stats.binomial_se(final, episodes),
         "runs": [run.id for run in curves.runs],
+        "ours": is_ours(curves.method),
     }
 
 
@@ -421,8 +431,9 @@ def markdown_table(summary: dict) -> str:
     ]
     for method, s in summary["methods"].items():
         reached = "never" if s["steps_to_threshold"] is None else f"{s['steps_to_threshold']:,}"
+        name = f"{method} (ours)" if is_ours(method) else method
         rows.append(
-            f"| {method} | {s['seeds']} | {s['final_success']:.3f} "
+            f"| {name} | {s['seeds']} | {s['final_success']:.3f} "
             f"| {_interval(s['ci_low'], s['ci_high'])} | {s['iqm']:.3f} "
             f"| {_interval(s['iqm_ci_low'], s['iqm_ci_high'])} | {s['auc']:.3f} "
             f"| {_interval(s['auc_ci_low'], s['auc_ci_high'])} | {reached} |"

@@ -183,6 +183,13 @@ def load_study(file: Path) -> Study:
         if not all(f"<{f}>" in filled for f in fields):
             raise fail(key, f"{template!r}: must name {names}")
 
+    for task, table in tasks.items():  # the name first (a registered id takes no sizes)
+        try:
+            resolve_task(table.get("id", task))
+            resolve_task(table.get("id", task), table.get("room_size"), table.get("boxes"),
+                         table.get("max_episode_steps"))
+        except EscError as err:
+            raise fail(f"tasks.{task}", _keys(str(err))) from None
     set_art = _open_set(data, arms, root, fail)
     work = WORK_ROOT / name
     cells = []
@@ -269,11 +276,15 @@ def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
                             config.max_episode_steps)
         manifest_config = run_config(config, spec, make_hyper(method, config.hyper))
     except EscError as err:
-        message = FLAGS.sub(lambda m: m.group(1).replace("-", "_"), str(err))
-        raise fail(f"{task}/{arm}", message) from None
+        raise fail(f"{task}/{arm}", _keys(str(err))) from None
     set_path = set_art.path if set_art is not None and method in NEEDS_SET else None
     run_id = artifact_id("run", manifest_config, input_ids(method, set_art))
     return config, manifest_config, run_id, set_path
+
+
+def _keys(message: str) -> str:
+    """finetune's message with its flags named as the study file's keys."""
+    return FLAGS.sub(lambda m: m.group(1).replace("-", "_"), message)
 
 
 def _hp_text(value):

@@ -1,0 +1,231 @@
+"""Variants of ours (issue 23): the annealed mix, shaping from V_proj, the count bonus."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from esc_cli import agents
+from esc_cli import finetune as ft
+from esc_cli.bonus import CountBonus
+from esc_cli.cli import app
+from esc_cli.hyper import annealed, make_hyper
+from esc_cli.networks import torch_threads
+
+FAST = {"learning_starts": 50, "target_network_frequency": 100, "batch_size": 8,
+        "hidden": (16, 16)}
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    with torch_threads(1):
+        yield
+
+
+def small(method, seeds, seed=0, hyper=None, steps=400):
+    hyper = {**FAST, **({"v_hidden": (16,)} if method == "dqn-embodied" else {}),
+             **(hyper or {})}
+    return ft.FinetuneConfig(task="pickup-grey-box", method=method, seeds=seeds, steps=steps,
+                             eval_every=200, eval_episodes=3, seed=seed, hyper=hyper)
+
+
+def rows_of(path, seed=None):
+    with path.open(newline="") as file:
+        rows = list(csv.DictReader(file))
+    return [r for r in rows if seed is None or r["seed"] == str(seed)]
+
+
+def batch(n=2, b=6, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    return {"reward": torch.rand(n, b, generator=gen),
+            "terminated": (torch.rand(n, b, generator=gen) < 0.3).float(),
+            "q_next": torch.randn(n, b, 6, generator=gen),
+            "next_protos": torch.randint(0, 5, (n, b, 6), generator=gen),
+            "v": torch.randn(5, generator=gen)}
+
+
+# -- the annealed mix ----------------------------------------------------------------------
+def test_beta_schedule_reaches_dqns_target_bit_for_bit_at_T():
+    f, T = batch(), 1000
+    assert annealed(0.5, T, 0) == 0.5 and annealed(0.5, T, 500) == 0.25
+    assert annealed(0.5, T, T) == 0.0 and annealed(0.5, T, 5 * T) == 0.0
+    assert annealed(0.5, 0, 10 ** 6) == 0.5  # T = 0: constant, as before
+    dqn = agents.dqn_target(f["reward"], f["terminated"], f["q_next"], 0.99)
+    for t in (T, T + 1, 10 * T):
+        got = agents.embodied_q_target(f["reward"], f["terminated"], f["q_next"],
+                                       f["next_protos"], f["v"].__getitem__, 0.99,
+                                       annealed(0.5, T, t))
+        assert torch.equal(got, dqn)
+    before = agents.embodied_q_target(f["reward"], f["terminated"], f["q_next"],
+                                      f["next_protos"], f["v"].__getitem__, 0.99,
+                                      annealed(0.5, T, T - 100))
+    assert not torch.equal(before, dqn)
+
+
+def test_v_role_none_is_discount_shrinkage():
+    """The control: V_proj's term is 0, so Q bootstraps (1 - beta) max Q alone."""
+    f = batch()
+    got = agents.embodied_q_target(f["reward"], f["terminated"], f["q_next"],
+                                   f["next_protos"], lambda k: torch.zeros(k.shape), 0.99, 0.4)
+    expect = f["reward"] + 0.99 * (1 - f["terminated"]) * 0.6 * f["q_next"].max(-1).values
+    assert torch.allclose(got, expect)
+
+
+# -- shaping -----------------------------------------------------------------------------
+def test_shaping_terms_telescope_over_a_terminated_episode():
+    """sum_t gamma^t F_t over an episode that terminates equals -Phi(x_0)."""
+    gen = torch.Generator().manual_seed(1)
+    gamma, steps = 0.9, 7
+    phi = torch.randn(steps + 1, generator=gen)  # Phi(x_0) ... Phi(x_T)
+    terminated = torch.zeros(steps)
+    terminated[-1] = 1.0  # the last transition terminates: Phi(x_T) counts as 0
+    F = agents.shaping_term(terminated, phi[:-1], phi[1:], gamma)  # (T,)
+    discounted = (gamma ** torch.arange(steps, dtype=torch.float32) * F).sum()
+    assert discounted.item() == pytest.approx(-phi[0].item(), abs=1e-5)
+
+
+def test_shaping_telescopes_with_n_step_discounts():
+    """With n-step transitions (x_t -> x_{t+k}, discount gamma^k) the chain telescopes too."""
+    gamma = 0.8
+    phi = torch.tensor([0.3, -1.0, 2.0, 0.5])  # x_0, x_3, x_5, x_6 (terminal)
+    discount = torch.tensor([gamma ** 3, gamma ** 2, gamma])
+    terminated = torch.tensor([0.0, 0.0, 1.0])
+    F = agents.shaping_term(terminated, phi[:-1], phi[1:], discount)
+    starts = torch.tensor([1.0, gamma ** 3, gamma ** 5])  # gamma^t at each start
+    assert (starts * F).sum().item() == pytest.approx(-0.3, abs=1e-6)
+
+
+def test_shaped_targets_by_hand():
+    f = batch()
+    gen = torch.Generator().manual_seed(3)
+    phi, phi_next = torch.randn(2, 6, generator=gen), torch.randn(2, 6, generator=gen)
+    y_q = agents.shaped_q_target(f["reward"], f["terminated"], f["q_next"], phi, phi_next, 0.9)
+    y_v = agents.shaped_v_target(f["reward"], f["terminated"], f["q_next"], phi_next, 0.9)
+    alive, qmax = 1 - f["terminated"], f["q_next"].max(-1).values
+    assert torch.allclose(y_q, f["reward"] + 0.9 * alive * qmax + 0.9 * alive * phi_next - phi,
+                          atol=1e-6)
+    assert torch.allclose(y_v, f["reward"] + 0.9 * alive * (qmax + phi_next), atol=1e-6)
+
+
+def test_shaping_run_trains(tiny_set, tmp_path):
+    run, _ = ft.finetune(small("dqn-embodied", 2, hyper={"v_role": "shaping"}), tiny_set.path,
+                         out=tmp_path / "shaping", quiet=True, tensorboard=False)
+    assert run.config["hyper"]["v_role"] == "shaping"
+    assert np.isfinite(run.metrics["final_q_loss"]) and np.isfinite(run.metrics["final_v_loss"])
+
+
+# -- the count bonus -----------------------------------------------------------------------
+def test_bonus_by_hand():
+    hyper = make_hyper("dqn", {"bonus": 1.0, "bonus_steps": 100, "bonus_over": "view",
+                               "bonus_scope": "episode"})
+    bonus = CountBonus(hyper, [0, 1], None)
+    first = bonus.rewards(0, [7, 7])
+    assert first.tolist() == pytest.approx([1 / np.sqrt(2)] * 2)  # per seed: both first visits
+    second = bonus.rewards(50, [7, 8])  # kappa halved by step 50
+    assert second.tolist() == pytest.approx([0.5 / np.sqrt(3), 0.5 / np.sqrt(2)])
+    bonus.episode_ended(0)  # episode scope: seed 0 starts counting again, seed 1 does not
+    assert bonus.rewards(0, [7, 8]).tolist() == pytest.approx([1 / np.sqrt(2), 1 / np.sqrt(3)])
+    assert bonus.rewards(100, [7, 8]).tolist() == [0.0, 0.0]
+
+
+def test_random_groups_are_per_seed_and_as_many_as_prototypes():
+    hyper = make_hyper("dqn", {"bonus": 1.0, "bonus_over": "random"})
+    bonus = CountBonus(hyper, [0, 1], 12)
+    rng = np.random.default_rng(0)
+    views = rng.integers(0, 11, (200, 7, 7, 3), dtype=np.uint8)
+    keys0 = [bonus.key(0, v, 0, None, a % 6) for a, v in enumerate(views)]
+    keys1 = [bonus.key(1, v, 0, None, a % 6) for a, v in enumerate(views)]
+    assert set(keys0) <= set(range(12)) and len(set(keys0)) == 12
+    assert keys0 != keys1  # each seed its own partition
+    assert keys0 == [bonus.key(0, v, 0, None, a % 6) for a, v in enumerate(views)]
+
+
+@pytest.mark.parametrize("over", ["view", "random", "prototype"])
+def test_counts_are_per_seed(tiny_set, tmp_path, over):
+    hyper = {"bonus": 0.5, "bonus_over": over, "bonus_scope": "episode" if over == "view"
+             else "run"}
+    together, _ = ft.finetune(small("dqn", 2, hyper=hyper), tiny_set.path, out=tmp_path / "two",
+                              quiet=True, tensorboard=False)
+    alone, _ = ft.finetune(small("dqn", 1, seed=1, hyper=hyper), tiny_set.path,
+                           out=tmp_path / "one", quiet=True, tensorboard=False)
+    assert rows_of(together.path / "curves.csv", 1) == rows_of(alone.path / "curves.csv")
+    if over != "view":
+        assert "set" in together.inputs  # counted over the set's prototypes (or as many groups)
+
+
+def test_evaluation_never_sees_the_bonus(tmp_path):
+    """A huge bonus changes what Q learns, never what an evaluation scores: returns stay the
+    task's (at most 1 per episode on pickup-grey-box), and a greedy policy's score is the
+    same function of its weights with or without the bonus option."""
+    run, _ = ft.finetune(small("dqn", 2, hyper={"bonus": 100.0, "bonus_over": "view"}),
+                         out=tmp_path / "bonus", quiet=True, tensorboard=False)
+    returns = [float(r["mean_return"]) for r in rows_of(run.path / "curves.csv")]
+    assert max(returns) <= 1.0
+    config = small("dqn", 2, hyper={"bonus": 100.0, "bonus_over": "view"})
+    spec = ft.resolve_task(config.task)
+    with_bonus = ft.Runner(config, spec, make_hyper("dqn", config.hyper), ft.Pretrained())
+    plain_config = small("dqn", 2)
+    plain = ft.Runner(plain_config, spec, make_hyper("dqn", plain_config.hyper),
+                      ft.Pretrained())
+    plain.agent.q.load_state_dict(with_bonus.agent.q.state_dict())
+    for round_ in range(2):
+        a, b = with_bonus.evaluate(round_, 0.0), plain.evaluate(round_, 0.0)
+        assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+def test_training_reward_holds_the_bonus(tmp_path):
+    config = small("dqn", 1, hyper={"bonus": 2.0, "bonus_over": "view"})
+    runner = ft.Runner(config, ft.resolve_task(config.task), make_hyper("dqn", config.hyper),
+                       ft.Pretrained())
+    for t in range(30):
+        runner.env_step(runner.act(t))
+        runner.step = t + 1
+    stored = runner.replay.data["reward"][0, :30]
+    assert (stored > 0).all() and stored.max() <= 2.0 / np.sqrt(2) + 1.0
+    assert runner.episode_return.max() <= 1.0  # the logged return is the task's
+
+
+# -- bad input -----------------------------------------------------------------------------
+BASE = ["finetune", "--task", "pickup-grey-box", "--steps", "200", "--eval-every", "100",
+        "--eval-episodes", "2", "--no-tensorboard"]
+
+
+@pytest.mark.parametrize("args,text", [
+    (["--method", "dqn", "--hp", "v_role=shaping"], "v_role"),
+    (["--method", "dqn", "--hp", "q_target_mix_steps=100"], "q_target_mix_steps"),
+    (["--method", "dqn", "--hp", "bonus=-1"], "bonus=-1"),
+    (["--method", "dqn", "--hp", "bonus=1", "--hp", "bonus_steps=-5"], "bonus_steps=-5"),
+    (["--method", "dqn", "--hp", "bonus=1", "--hp", "bonus_over=pixels"], "bonus_over=pixels"),
+    (["--method", "dqn", "--hp", "bonus=1", "--hp", "bonus_scope=life"], "bonus_scope=life"),
+    (["--method", "dqn", "--hp", "bonus=1", "--hp", "bonus_over=prototype"], "needs --set"),
+    (["--method", "dqn", "--hp", "bonus=1", "--hp", "bonus_over=random"], "needs --set"),
+])
+def test_bad_variant_input_is_one_line_exit_2_nothing_written(tmp_path, args, text):
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, [*BASE, *args, "--out", str(out)])
+    assert result.exit_code == 2, result.output
+    assert text in result.output and len(result.output.strip().splitlines()) == 1
+    assert not list(tmp_path.iterdir())
+
+
+def test_negative_T_on_dqn_embodied_is_refused(tiny_set, tmp_path):
+    result = CliRunner().invoke(app, [*BASE, "--method", "dqn-embodied", "--set",
+                                      str(tiny_set.path), "--hp", "q_target_mix_steps=-1",
+                                      "--out", str(tmp_path / "r")])
+    assert result.exit_code == 2 and "q_target_mix_steps=-1" in result.output
+    assert not (tmp_path / "r").exists()
+
+
+def test_variants_are_labelled_ours(tiny_set, tmp_path):
+    from esc_cli.report import is_ours, load_runs
+
+    mix, _ = ft.finetune(small("dqn-embodied", 1, hyper={"q_target_mix": 0.5,
+                                                         "q_target_mix_steps": 200}),
+                         tiny_set.path, out=tmp_path / "mix", quiet=True, tensorboard=False)
+    _, methods = load_runs([mix.path])
+    (label,) = methods
+    assert label == "dqn-embodied[q_target_mix=0.5,q_target_mix_steps=200]" and is_ours(label)
