@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from esc_cli.agents import dqn_target, embodied_q_target, embodied_v_target
+from esc_cli.agents import dqn_target, embodied_q_target, embodied_v_target, shaping_term
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, input_paths, open_artifact
 from esc_cli.console import progress
 from esc_cli.domains import N_ACTIONS
@@ -46,6 +46,12 @@ from esc_cli.tasks import TaskEnv, TaskSpec, resolve_task
 RESULT_FILE = "diagnosis.json"
 REPORT_FILE = "diagnosis.md"
 POLICIES = ("embodied", "q", "random_groups", "identity")  # offline_success_<name>
+# shaping from the set (a variant of ours), offline: tabular Q-iteration from zero for a few
+# sweeps, plain or shaped by a potential (the set's V_proj, or the oracle's), then greedy
+# success: how much sooner a potential points the greedy policy the right way. At
+# convergence shaping changes no greedy action (Ng et al. 1999), so only early sweeps differ.
+SHAPING_SWEEPS = (5, 20)
+SHAPING_POLICIES = ("q", "shaping", "oracle_shaping")  # offline_success_<name>_k<sweeps>
 
 
 @dataclass(frozen=True)
@@ -223,9 +229,54 @@ class Tabular:
                 break
         return Solved(q.view(-1, N_ACTIONS), iteration, delta <= self.tol, delta, v)
 
+    def shaped_sweeps(self, sweeps: int, potential: torch.Tensor | None) -> torch.Tensor:
+        """Q (S, 6) after ``sweeps`` sweeps of tabular Q-iteration from zero, with each
+        target shaped by F = gamma Phi(x') - Phi(x) for a state ``potential`` Phi (S,)
+        (Phi(x') = 0 at a termination; None: unshaped)."""
+        q = torch.zeros(self.n_pairs, dtype=torch.float64)
+        for _ in range(sweeps):
+            y = dqn_target(self.r, self.term, q.view(-1, N_ACTIONS)[self.s2], self.gamma)
+            if potential is not None:
+                y = y + shaping_term(self.term, potential[self.s], potential[self.s2],
+                                     self.gamma)
+            q = scatter_mean(self.pair, y, self.pair_counts, q)
+        return q.view(-1, N_ACTIONS)
+
     def transition_values(self, q: torch.Tensor) -> torch.Tensor:
         """(T,) each transition's one-step value under ``q``: r + gamma * max_a' q(x', a')."""
         return dqn_target(self.r, self.term, q[self.s2], self.gamma)
+
+
+def potentials(groups: torch.Tensor, group_values: torch.Tensor) -> torch.Tensor:
+    """Phi(x) = max_a value(g(x, a)) (S,) from each state's 6 groups (S, 6)."""
+    return group_values[groups].max(dim=1).values
+
+
+def oracle_group_values(tab: Tabular, reference: Solved, groups: torch.Tensor,
+                        n_groups: int) -> torch.Tensor:
+    """The ceiling of a potential over the set: each group's mean of Q*(x, a) over the
+    transitions whose (x, a) it holds (the best a table over prototypes can know)."""
+    taken = groups.reshape(-1)[tab.pair]  # (T,)
+    counts = torch.bincount(taken, minlength=n_groups).double()
+    q_taken = reference.q.reshape(-1)[tab.pair]  # (T,) Q*(x, a)
+    return scatter_mean(taken, q_taken, counts, torch.zeros(n_groups, dtype=torch.float64))
+
+
+def shaping_offline(spec: TaskSpec, tab: Tabular, replay: Replay, reference: Solved,
+                    embodied: Solved, groups: torch.Tensor, config) -> dict:
+    """Greedy success after ``SHAPING_SWEEPS`` sweeps: unshaped, shaped by the set's V_proj
+    (offline Algorithm 2's table), and shaped by the oracle potential over the same set."""
+    n_groups = len(embodied.v)
+    phis = {"q": None, "shaping": potentials(groups, embodied.v),
+            "oracle_shaping": potentials(groups, oracle_group_values(tab, reference, groups,
+                                                                     n_groups))}
+    out = {}
+    for sweeps in SHAPING_SWEEPS:
+        for name, phi in phis.items():
+            q = tab.shaped_sweeps(sweeps, phi)
+            out[f"offline_success_{name}_k{sweeps}"] = round(greedy_success(
+                spec, q, replay, config.episodes, config.seed), 6)
+    return out
 
 
 def explained_share(values: torch.Tensor, groups: torch.Tensor) -> float:
@@ -362,6 +413,11 @@ MD_ROWS = (
     ("offline_success_random_groups", "V_proj over random groups"),
     ("offline_success_identity", "V_proj over one group per pair"),
     ("random_policy_success", "the uniform-random policy (the replay's episodes)"),
+    *((f"offline_success_{name}_k{k}", f"{label}, {k} sweeps")
+      for k in SHAPING_SWEEPS for name, label in (
+          ("q", "tabular Q-iteration, unshaped"),
+          ("shaping", "shaped by the set's V_proj (ours)"),
+          ("oracle_shaping", "shaped by the oracle potential over the set (ceiling)"))),
 )
 
 
@@ -372,6 +428,8 @@ def markdown(result: dict) -> str:
              f"as a fixed replay; greedy success over {c['episodes']} fresh episodes.", "",
              "| metric | value |", "|---|---:|"]
     for key, label in MD_ROWS:
+        if key not in m:  # a diagnosis made before the row existed
+            continue
         value = m[key]
         if key == "prototypes_hit":
             text = f"{value:,} of {m['k']:,}"
@@ -475,6 +533,8 @@ def _diagnose(config: DiagnoseConfig, spec: TaskSpec, set_art: Artifact, sf_art:
             metrics[f"offline_success_{name}"] = greedy_success(
                 spec, solved[name].q, replay, config.episodes, config.seed)
             bar.advance(evaluate)
+        metrics |= shaping_offline(spec, tab, replay, reference, solved["embodied"],
+                                   proto_groups, config)
     seconds["evaluate"] = time.perf_counter() - t0 - sum(seconds.values())
     metrics = {k: round(v, 6) if isinstance(v, float) else v for k, v in metrics.items()}
     metrics["iterations"] = {name: s.iterations for name, s in solved.items()}

@@ -218,3 +218,27 @@ def test_a_set_whose_dataset_is_gone_still_diagnoses_without_the_pretrain_distan
     art, _ = dg.diagnose(config(), open_artifact(moved).path, out=tmp_path / "d", quiet=True)
     assert art.metrics["distance_median_pretrain"] is None
     assert "n/a (dataset not found)" in (art.path / dg.REPORT_FILE).read_text()
+
+
+def test_shaped_sweeps_by_hand():
+    """One sweep with the oracle potential Phi = V* already points state 0 the right way;
+    unshaped, one sweep leaves state 0 all zeros (the reward is two steps away)."""
+    tab = dg.Tabular(chain_replay(), gamma=0.5, max_iterations=100, tol=1e-12)
+    plain = tab.shaped_sweeps(1, None)
+    assert plain[0].abs().max() == 0.0 and plain[1, 3] == 1.0
+    phi = torch.tensor([0.5, 1.0, 0.0], dtype=torch.float64)  # V*(0), V*(1), terminal
+    shaped = tab.shaped_sweeps(1, phi)
+    # Q_s(0, 2) = 0 + 0.5 * 1.0 - 0.5 = 0; Q_s(0, 0) = 0.5 * 0.5 - 0.5 = -0.25: 2 is best
+    assert shaped[0, 2] == pytest.approx(0.0) and shaped[0, 0] == pytest.approx(-0.25)
+    # at convergence shaping changes no greedy action: Q_s = Q* - Phi
+    converged = tab.shaped_sweeps(200, phi)
+    q = tab.q_learning().q
+    torch.testing.assert_close(converged, q - phi[:, None] * (tab.pair_counts.view(3, 6) > 0))
+
+
+def test_diagnosis_reports_offline_shaping(tiny_set, tmp_path):
+    art, _ = dg.diagnose(config(), tiny_set.path, out=tmp_path / "d", quiet=True)
+    for k in dg.SHAPING_SWEEPS:
+        for name in dg.SHAPING_POLICIES:
+            assert 0.0 <= art.metrics[f"offline_success_{name}_k{k}"] <= 1.0
+    assert "shaped by the set's V_proj (ours)" in dg.read_report(art)
