@@ -332,7 +332,12 @@ def finetune_runs(jobs: list[tuple], seeds_per_task: int = 16, resume: bool = Fa
     if not prepared:
         return [results[i] for i in range(len(jobs))]
     with ray_session(address, num_cpus=workers) as ray, progress(quiet) as bar:
-        board = ray.remote(num_cpus=0)(ProgressBoard).remote()
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        # on the driver's node: a board on a node that is lost would take the command with it
+        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(),
+                                              soft=False)
+        board = ray.remote(num_cpus=0)(ProgressBoard).options(scheduling_strategy=here).remote()
         task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(_train_group)
         refs, groups, bars, totals = {}, {}, {}, {}
         session = uuid.uuid4().hex  # tells this command's attempts from an earlier one's

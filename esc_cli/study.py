@@ -59,7 +59,8 @@ def _run_at(path: Path, cell: Cell, study: Study) -> Artifact | None:
         return None
     run = open_artifact(path, kind="run")  # intact, or one line saying what is wrong
     if run.id != cell.id:
-        differs = _differences(run.config, cell.run_config) or ["inputs (another set)"]
+        planned = json.loads(json.dumps(cell.run_config))  # tuples as the manifest's lists
+        differs = _differences(run.config, planned) or ["inputs (another set)"]
         raise EscError(f"{path}: holds run {run.id[:12]}, but {study.file} makes {cell.key} "
                        f"the run {cell.id[:12]} (they differ in {', '.join(differs)}); remove "
                        "it, or give the study the options it was run with")

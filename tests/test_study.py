@@ -1,0 +1,376 @@
+"""esc study: a smoke study on real tiny pieces run, stopped by SIGTERM and resumed; kept runs
+read back; --only; every bad input one line with nothing written; two Ray nodes with the
+worker node's raylet killed mid-study; the shipped studies resolve to the committed kept
+runs and report the committed numbers."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from esc_cli.artifacts import open_artifact, verify_one
+from esc_cli.cli import app
+from esc_cli.finetune import KNOWN_METHODS, FinetuneConfig, prepare_run
+from esc_cli.studyfile import input_ids, load_study
+
+ROOT = Path(__file__).resolve().parents[1]
+ESC = [sys.executable, "-m", "esc_cli"]
+SMALL_HP = ("hp = { learning_starts = 50, hidden = [16, 16], batch_size = 8, "
+            "target_network_frequency = 100 }")
+
+
+def smoke_study(set_path: Path, steps: int = 1500, extra: str = "") -> str:
+    return f"""
+name = "smoke"
+set = "{set_path}"
+dir = "kept"
+seeds = 2
+steps = {steps}
+eval_every = 500
+eval_episodes = 2
+{SMALL_HP}
+
+[tasks.put-near]
+room_size = 6
+boxes = 1
+max_episode_steps = 50
+
+[arms.dqn]
+method = "dqn"
+
+[arms.dqn-embodied]
+method = "dqn-embodied"
+hp = {{ v_hidden = [16, 16] }}
+{extra}"""
+
+
+def write_study(directory: Path, text: str) -> Path:
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "smoke.toml").write_text(text)
+    return directory / "smoke.toml"
+
+
+def esc(*args, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
+    done = subprocess.run([*ESC, *map(str, args)], cwd=cwd, capture_output=True, text=True,
+                          env={**os.environ, "COLUMNS": "200"})
+    if check:
+        assert done.returncode == 0, done.stdout + done.stderr
+    return done
+
+
+def states(file: Path, cwd: Path) -> dict[str, str]:
+    runs = json.loads(esc("study", "status", file, "--json", cwd=cwd).stdout)["runs"]
+    assert all(set(r) >= {"task", "arm", "id", "state"} for r in runs)
+    return {f"{r['task']}/{r['arm']}": r["state"] for r in runs}
+
+
+def curves(kept: Path) -> dict[str, str]:
+    return {arm.name: (arm / "curves.csv").read_text()
+            for arm in sorted((kept / "runs" / "put-near").iterdir())}
+
+
+def descendants(pid: int) -> set[int]:
+    """Every live process below ``pid``, from /proc."""
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if fields[0] != "Z":
+                parents[int(entry.name)] = int(fields[1])
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {child for child, parent in parents.items() if parent in frontier}
+        found |= frontier
+    return found
+
+
+def wait_for(condition, timeout: float, what: str):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if value := condition():
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture(scope="module")
+def reference(tiny_set, tmp_path_factory):
+    """The smoke study run once, never interrupted, on this machine: its kept runs."""
+    where = tmp_path_factory.mktemp("reference")
+    file = write_study(where, smoke_study(tiny_set.path))
+    esc("study", "run", file, "--workers", "2", "--no-tensorboard", cwd=where)
+    return where / "kept"
+
+
+# -- the shipped studies ---------------------------------------------------------------------
+def test_paper_verdict_is_complete_for_goal_and_pickup_and_put_near_is_missing():
+    runs = json.loads(esc("study", "status", "studies/paper-verdict.toml", "--json",
+                          cwd=ROOT).stdout)["runs"]
+    by_task: dict[str, set] = {}
+    for run in runs:
+        by_task.setdefault(run["task"], set()).add(run["state"])
+        if run["state"] == "complete":  # the committed kept run, with the id the file gives
+            manifest = json.loads((ROOT / run["path"] / "manifest.json").read_text())
+            assert manifest["id"] == run["id"]
+            assert run["path"] == f"docs/verdict/runs/{run['task']}/{run['arm']}"
+    assert by_task == {"goal": {"complete"}, "pickup-grey-box": {"complete"},
+                       "put-near": {"missing"}}
+    # put-near's runs were never kept, but the file gives them the ids the committed
+    # put-near reports were made from
+    ids = {r["id"] for r in runs if r["task"] == "put-near"}
+    made_from = set()
+    for report in ("put-near", "put-near-ablations"):
+        manifest = json.loads((ROOT / "docs/verdict" / report / "manifest.json").read_text())
+        made_from |= {ref["id"] for ref in manifest["inputs"].values()}
+    assert ids == made_from
+
+
+def test_budget_study_is_complete():
+    runs = json.loads(esc("study", "status", "studies/budget-500k.toml", "--json",
+                          cwd=ROOT).stdout)["runs"]
+    assert {(r["task"], r["state"]) for r in runs} == {("goal", "complete"),
+                                                       ("pickup-grey-box", "complete")}
+
+
+NUMBERS = ("final_success", "ci_low", "ci_high", "iqm", "iqm_ci_low", "iqm_ci_high", "auc",
+           "auc_ci_low", "auc_ci_high", "auc_iqm", "steps_to_threshold", "seeds",
+           "prob_improvement", "runs")
+
+
+def test_paper_verdict_report_reproduces_the_committed_numbers(tmp_path):
+    out = tmp_path / "report"
+    esc("study", "report", "studies/paper-verdict.toml", "--out", out, cwd=ROOT)
+    study = json.loads((out / "study.json").read_text())
+    for task in ("goal", "pickup-grey-box"):
+        fresh = json.loads((out / task / "summary.json").read_text())
+        committed = json.loads((ROOT / "docs/verdict" / task / "summary.json").read_text())
+        assert list(fresh["methods"]) == list(committed["methods"])
+        for method, numbers in committed["methods"].items():
+            for key in NUMBERS:
+                if key in numbers:
+                    assert fresh["methods"][method][key] == numbers[key], (task, method, key)
+            arm = study["tasks"][task]["arms"][method]
+            assert arm["final_success"] == numbers["final_success"]
+            assert (arm["ci_low"], arm["ci_high"]) == (numbers["ci_low"], numbers["ci_high"])
+        assert fresh["comparisons"] == committed["comparisons"]
+        for claim, judged in committed["claims"].items():
+            assert fresh["claims"][claim]["verdict"] == judged["verdict"]
+            assert fresh["claims"][claim]["pairs"] == judged["pairs"]
+        # dqn-embodied's verdict against dqn in study.json is eval's comparison
+        assert (study["tasks"][task]["arms"]["dqn-embodied"]["vs_dqn"]
+                == committed["comparisons"]["dqn"])
+    assert study["tasks"]["put-near"]["arms"] == {}
+    assert len(study["tasks"]["put-near"]["missing"]) == 7
+    assert (out / "study.png").stat().st_size > 0 and "## pickup-grey-box" in (
+        out / "study.md").read_text()
+
+
+def test_the_study_ids_are_finetunes_ids(tiny_set, tmp_path):
+    """The ids read from the set's lineage are the ones prepare_run makes, for every method."""
+    arms = "\n".join(f'[arms.{m}]\nmethod = "{m}"\n' for m in KNOWN_METHODS)
+    file = write_study(tmp_path, f'name = "ids"\nset = "{tiny_set.path}"\nseeds = 3\n'
+                       f'eval_epsilon = [0, 0.05]\nprotocol = "paper"\n'
+                       f'hp = {{ hidden = [16, 16] }}\n[tasks.goal]\nroom_size = 6\n{arms}')
+    study = load_study(file)
+    assert len(study.cells) == len(KNOWN_METHODS)
+    for cell in study.cells:
+        set_path = tiny_set.path if cell.config.method != "random" else None
+        *_, writer = prepare_run(cell.config, set_path, tmp_path / "x", False, {})
+        assert writer.id == cell.id, cell.arm
+    assert input_ids("dqn", None) == {}
+    plain = FinetuneConfig(task="goal", method="dqn", seeds=3, room_size=6,
+                           eval_epsilon=(0.0, 0.05),
+                           hyper={"hidden": "16,16", "n_step": 1, "double": False,
+                                  "loss": "mse", "max_grad_norm": 0.0, "obs_encoding": "raw",
+                                  "learning_starts": 1000})
+    assert prepare_run(plain, None, tmp_path / "y", False, {})[3].id == study.cells[1].id
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+# -- a smoke study: run, SIGTERM, resume ---------------------------------------------------------
+def test_a_study_stopped_by_sigterm_resumes_and_keeps_its_runs(tiny_set, tmp_path, reference):
+    file = write_study(tmp_path, smoke_study(tiny_set.path))
+    assert states(file, tmp_path) == {"put-near/dqn": "missing",
+                                      "put-near/dqn-embodied": "missing"}
+    dry = esc("study", "run", file, "--dry-run", cwd=tmp_path)
+    assert "estimate" in dry.stdout and "2 runs to do" in dry.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["smoke.toml"]  # nothing written
+
+    work = tmp_path / "artifacts" / "studies" / "smoke" / "put-near"
+    checkpoints = [work / f".{arm}.partial" / "checkpoint.pt" for arm in ("dqn", "dqn-embodied")]
+    proc = subprocess.Popen([*ESC, "study", "run", str(file), "--workers", "2",
+                             "--no-tensorboard"], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: any(c.is_file() for c in checkpoints), 240, "a first checkpoint")
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143, out + err
+    assert "interrupted (SIGTERM)" in err and "Traceback" not in err
+    stopped = states(file, tmp_path)
+    assert "partial" in stopped.values() and "complete" not in stopped.values()
+    assert not (tmp_path / "kept" / "runs" / "put-near").exists() or not any(
+        (tmp_path / "kept" / "runs" / "put-near").iterdir())
+
+    esc("study", "run", file, "--workers", "2", "--no-tensorboard", cwd=tmp_path)
+    assert set(states(file, tmp_path).values()) == {"complete"}
+    kept = tmp_path / "kept"
+    assert curves(kept) == curves(reference)  # resumed: the curves of a study never stopped
+    for arm in ("dqn", "dqn-embodied"):
+        run = open_artifact(kept / "runs" / "put-near" / arm, kind="run")
+        assert run.manifest["runtime"]["weights"] is False and verify_one(run.path).ok
+        assert (work / arm / "model.safetensors").is_file()  # the full run stays in artifacts/
+
+
+def test_kept_runs_are_read_back_without_the_full_runs(tiny_set, tmp_path, reference):
+    """A study committed with its kept runs and finished elsewhere: no artifacts/ here."""
+    shutil.copytree(reference, tmp_path / "kept")
+    file = write_study(tmp_path, smoke_study(tiny_set.path))
+    assert set(states(file, tmp_path).values()) == {"complete"}
+    again = esc("study", "run", file, cwd=tmp_path)
+    assert "every run is complete" in again.stderr
+    assert not (tmp_path / "artifacts").exists()
+    esc("study", "report", file, cwd=tmp_path)
+    study = json.loads((tmp_path / "kept" / "study.json").read_text())
+    arms = study["tasks"]["put-near"]["arms"]
+    assert set(arms) == {"dqn", "dqn-embodied"} and arms["dqn-embodied"]["seeds"] == 2
+    assert arms["dqn-embodied"]["vs_dqn"] == "too few seeds"
+    summary = json.loads((tmp_path / "kept" / "put-near" / "summary.json").read_text())
+    assert set(summary["methods"]) == {"dqn", "dqn-embodied"}
+    assert (tmp_path / "kept" / "study.png").is_file()
+
+
+def test_only_runs_the_runs_named(tiny_set, tmp_path):
+    extra = '\n[arms.random]\nmethod = "random"\n'
+    file = write_study(tmp_path, smoke_study(tiny_set.path, steps=200, extra=extra).replace(
+        "eval_every = 500", "eval_every = 100"))
+    esc("study", "run", file, "--only", "put-near/random", cwd=tmp_path)
+    assert states(file, tmp_path) == {"put-near/dqn": "missing",
+                                      "put-near/dqn-embodied": "missing",
+                                      "put-near/random": "complete"}
+    only = json.loads(esc("study", "status", file, "--json", "--only", "put-near/dqn*",
+                          cwd=tmp_path).stdout)["runs"]
+    assert [r["arm"] for r in only] == ["dqn", "dqn-embodied"]
+    bad = esc("study", "run", file, "--only", "goal/dqn", cwd=tmp_path, check=False)
+    assert bad.returncode == 2 and "--only goal/dqn: no such run" in bad.stderr
+
+
+# -- bad input: one line, exit 2, nothing started or written -------------------------------------
+BAD = {
+    "unknown task": ("[tasks.put-near]", "[tasks.gaol]", "tasks.gaol", "gaol: unknown task"),
+    "unknown method": ('method = "dqn"', 'method = "dqm"', "put-near/dqn: method dqm: unknown",
+                       None),
+    "unknown hp key": ("[arms.dqn]\nmethod = \"dqn\"", "[arms.dqn]\nmethod = \"dqn\"\n"
+                       "hp = { learning_rat = 1 }", "put-near/dqn: hp learning_rat: not a "
+                       "hyperparameter of dqn", None),
+    "an arm without a method": ('[arms.dqn]\nmethod = "dqn"', "[arms.dqn]\nseeds = 3",
+                                "arms.dqn: has no method", None),
+    "an unknown key": ("eval_episodes = 2", "eval_episodes = 2\nevaluations = 3",
+                       "the top level: unknown key 'evaluations'", None),
+    "an unknown arm key": ('[arms.dqn]\nmethod = "dqn"', '[arms.dqn]\nmethod = "dqn"\n'
+                           "stepz = 10", "arms.dqn: unknown key 'stepz'", None),
+    "invalid TOML": ("seeds = 2", "seeds = = 2", "not valid TOML", "line 5"),
+    "a set that does not exist": ('dir = "kept"', 'dir = "kept"', "set: ", "no such directory"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_input_is_one_line_and_writes_nothing(case, tiny_set, tmp_path):
+    old, new, message, also = BAD[case]
+    text = smoke_study(tiny_set.path)
+    if case == "a set that does not exist":
+        text = text.replace(str(tiny_set.path), str(tmp_path / "no-set"))
+    assert old in text
+    file = write_study(tmp_path, text.replace(old, new, 1))
+    for command in ("run", "status", "report"):
+        result = CliRunner().invoke(app, ["study", command, str(file)])
+        assert result.exit_code == 2, result.output
+        assert message in result.output and (also is None or also in result.output)
+        assert len(result.output.strip().splitlines()) == 1 and "Traceback" not in result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["smoke.toml"]
+
+
+def test_a_set_that_fails_its_check_is_refused(tiny_set, tmp_path):
+    damaged = tmp_path / "set"
+    shutil.copytree(tiny_set.path, damaged)
+    with (damaged / "prototypes.safetensors").open("ab") as f:
+        f.write(b"0")
+    file = write_study(tmp_path / "study", smoke_study(damaged))
+    result = CliRunner().invoke(app, ["study", "run", str(file)])
+    assert result.exit_code == 2 and "set: " in result.output and "damaged" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+    assert sorted(p.name for p in (tmp_path / "study").iterdir()) == ["smoke.toml"]
+
+
+def test_a_kept_run_of_another_config_is_refused(tiny_set, tmp_path, reference):
+    shutil.copytree(reference, tmp_path / "kept")
+    file = write_study(tmp_path, smoke_study(tiny_set.path, steps=2000))
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    for command in ("run", "status", "report"):
+        result = CliRunner().invoke(app, ["study", command, str(file)])
+        assert result.exit_code == 2, result.output
+        assert "kept/runs/put-near/dqn: holds run" in result.output
+        assert "differ in steps" in result.output
+        assert len(result.output.strip().splitlines()) == 1
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
+
+
+# -- two Ray nodes, the worker node's raylet killed mid-study -----------------------------------
+def test_a_study_on_two_ray_nodes_survives_a_lost_node(tiny_set, tmp_path, reference):
+    pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    fast_health = {"health_check_initial_delay_ms": 0, "health_check_period_ms": 500,
+                   "health_check_failure_threshold": 3}
+    cluster = Cluster(initialize_head=True, head_node_args={
+        "num_cpus": 1, "include_dashboard": False, "_system_config": fast_health})
+    worker = cluster.add_node(num_cpus=1)
+    try:
+        cluster.wait_for_nodes()
+        raylet = worker.all_processes["raylet"][0].process
+        file = write_study(tmp_path, smoke_study(tiny_set.path))
+        groups = (tmp_path / "artifacts" / "studies" / "smoke" / "put-near" / ".dqn.partial"
+                  / "groups")
+        checkpoints = [groups / f".seeds-{s}-{s}.partial" / "checkpoint.pt" for s in (0, 1)]
+        proc = subprocess.Popen(
+            [*ESC, "study", "run", str(file), "--only", "put-near/dqn", "--backend", "ray",
+             "--ray-address", cluster.address, "--seeds-per-task", "1", "--no-tensorboard"],
+            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            # both groups training, one on each node: then the worker node goes
+            wait_for(lambda: all(c.is_file() for c in checkpoints) or proc.poll() is not None,
+                     240, "both groups' first checkpoints")
+            assert proc.poll() is None, "the study ended before the node could be killed"
+            lost = [raylet.pid, *descendants(raylet.pid)]  # the node: raylet and its workers
+            for pid in lost:
+                os.kill(pid, signal.SIGKILL)
+            out, err = proc.communicate(timeout=300)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode == 0, out + err
+    finally:
+        cluster.shutdown()
+    kept = tmp_path / "kept" / "runs" / "put-near" / "dqn"
+    assert (kept / "curves.csv").read_text() == (reference / "runs" / "put-near" / "dqn" /
+                                                 "curves.csv").read_text()
+    run = open_artifact(kept, kind="run")
+    assert run.id == open_artifact(reference / "runs" / "put-near" / "dqn").id
+    assert run.manifest["runtime"]["backend"] == "ray"
+    assert sum(run.manifest["runtime"]["retries"].values()) >= 1, run.manifest["runtime"]
+    assert run.metrics["retries"] >= 1
