@@ -8,20 +8,18 @@ live in :data:`SCALES`, each with the reason it is that size.
 
 from __future__ import annotations
 
-import multiprocessing
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from esc_cli import stopping
 from esc_cli.artifacts import Artifact, EscError
 from esc_cli.collect import CollectConfig, collect
-from esc_cli.console import console, progress
+from esc_cli.console import console
 from esc_cli.embodied_set import BuildSetConfig, build_set
-from esc_cli.finetune import METHODS, FinetuneConfig, finetune
-from esc_cli.raybackend import check_backend, finetune_runs, import_ray
+from esc_cli.finetune import METHODS, FinetuneConfig
+from esc_cli.raybackend import check_backend, import_ray
 from esc_cli.report import EvalConfig, evaluate, read_summary, summary_markdown
+from esc_cli.scheduler import Job, run_local, run_ray
 from esc_cli.sf import SFConfig, train_sf
 from esc_cli.vae import VAEConfig, train_vae
 
@@ -103,104 +101,6 @@ def _stage(name: str, run) -> Artifact:
     return artifact
 
 
-_UPDATES = None  # in a finetune worker process: the queue its progress goes to
-
-
-def _init_worker(updates) -> None:
-    global _UPDATES
-    stopping.worker_defaults()  # the parent stops us with SIGTERM; Ctrl-C is the parent's
-    _UPDATES = updates
-
-
-def _finetune_job(config: FinetuneConfig, set_path: Path, out: Path,
-                  tensorboard: bool = True) -> tuple[Artifact, bool]:
-    """One method in a worker process; its progress goes to the worker's queue."""
-    return finetune(config, set_path=set_path, out=out, quiet=True, threads=1, resume=True,
-                    on_progress=lambda step, text: _UPDATES.put((config.method, step, text)),
-                    tensorboard=tensorboard)
-
-
-def stop_pool(pool: ProcessPoolExecutor) -> None:
-    """End a pool's worker processes now (interrupt or failure): ``shutdown`` alone would
-    wait for every running job. A finetune killed here resumes from its last checkpoint."""
-    processes = list((pool._processes or {}).values())  # noqa: SLF001 - no public way in 3.11
-    pool.shutdown(wait=False, cancel_futures=True)
-    for process in processes:
-        if process.is_alive():
-            process.terminate()
-    for process in processes:
-        process.join()
-
-
-def _finetune_all(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path, workers: int,
-                  quiet: bool, tensorboard: bool = True) -> list[Artifact]:
-    """The finetune runs, one after another, or ``workers`` methods at a time.
-
-    In parallel each method trains in its own process with one torch thread (the runs are
-    the same numbers either way: each depends only on its config and seeds); their progress
-    comes back through a queue to one bar per method. An interrupt (SIGINT, SIGTERM) ends
-    every worker; the same command resumes each run from its last checkpoint.
-    """
-    if workers <= 1:
-        return [_stage(f"finetune {c.method}", lambda c=c: finetune(
-            c, set_path=set_path, out=runs_dir / c.method, quiet=quiet, resume=True,
-            tensorboard=tensorboard)) for c in configs]
-    console.rule(f"[bold]finetune: {len(configs)} methods, {workers} at a time")
-    start = time.perf_counter()
-    runs: dict[str, Artifact] = {}
-    context = multiprocessing.get_context("spawn")  # torch and fork do not mix
-    updates = context.Queue()
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(configs)), mp_context=context,
-                               initializer=_init_worker, initargs=(updates,))
-    try:
-        with progress(quiet) as bar:
-            steps = {c.method: c.steps for c in configs}
-            bars = {c.method: bar.add_task(f"finetune {c.method}", total=c.steps,
-                                           status="queued") for c in configs}
-            jobs = {pool.submit(_finetune_job, c, set_path, runs_dir / c.method,
-                                tensorboard): c.method for c in configs}
-            pending = set(jobs)
-            while pending:
-                finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
-                while not updates.empty():
-                    method, step, text = updates.get()
-                    bar.update(bars[method], completed=step, status=text)
-                for job in finished:
-                    artifact, skipped = job.result()
-                    method = jobs[job]
-                    runs[method] = artifact
-                    what = ("reused" if skipped
-                            else f"done at {time.perf_counter() - start:.1f} s")
-                    bar.update(bars[method], completed=steps[method], status=what)
-                    success = artifact.metrics.get("final_success_mean")
-                    tail = f", final success {success:.2f}" if success is not None else ""
-                    console.print(f"[green]finetune {method}[/green] {what}: {artifact.path} "
-                                  f"({artifact.id[:12]}){tail}")
-    except BaseException:
-        stop_pool(pool)
-        raise
-    finally:
-        pool.shutdown(wait=True)
-        updates.cancel_join_thread()
-    return [runs[c.method] for c in configs]
-
-
-def _finetune_ray(configs: list[FinetuneConfig], set_path: Path, runs_dir: Path,
-                  ray_address: str | None, quiet: bool, tensorboard: bool) -> list[Artifact]:
-    """The five methods on Ray, every seed group of every method submitted at once."""
-    console.rule(f"[bold]finetune: {len(configs)} methods on Ray")
-    start = time.perf_counter()
-    results = finetune_runs([(c, set_path, runs_dir / c.method) for c in configs],
-                            resume=True, address=ray_address, quiet=quiet,
-                            tensorboard=tensorboard)
-    for config, (artifact, skipped) in zip(configs, results, strict=True):
-        what = "reused" if skipped else f"done at {time.perf_counter() - start:.1f} s"
-        console.print(f"[green]finetune {config.method}[/green] {what}: {artifact.path} "
-                      f"({artifact.id[:12]}), final success "
-                      f"{artifact.metrics.get('final_success_mean', float('nan')):.2f}")
-    return [artifact for artifact, _ in results]
-
-
 def pipeline(scale: str, task: str = "put-near", out: Path | None = None, workers: int = 1,
              device: str = "cpu", quiet: bool = False, tensorboard: bool = True,
              backend: str = "local", ray_address: str | None = None) -> Artifact:
@@ -239,12 +139,13 @@ def pipeline(scale: str, task: str = "put-near", out: Path | None = None, worker
                        hyper=s.hyper, **task_options)
         for method in METHODS
     ]
+    # the five methods through esc study's scheduler: `workers` processes, or Ray
+    jobs = [Job(c.method, c, embodied_set.path, root / "runs" / c.method) for c in configs]
     if backend == "ray":
-        runs = _finetune_ray(configs, embodied_set.path, root / "runs", ray_address, quiet,
-                             tensorboard)
+        results = run_ray(jobs, ray_address, quiet=quiet, tensorboard=tensorboard)
     else:
-        runs = _finetune_all(configs, embodied_set.path, root / "runs", workers, quiet,
-                             tensorboard)
+        results = run_local(jobs, workers, quiet, tensorboard)
+    runs = [artifact for artifact, _ in results]
     report = _stage("eval", lambda: evaluate(EvalConfig(), [r.path for r in runs],
                                              out=root / "report"))
     summary = read_summary(report)

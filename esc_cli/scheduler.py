@@ -112,7 +112,8 @@ def run_local(jobs: list[Job], workers: int, quiet: bool = False, tensorboard: b
     rates = Rates()
     try:
         with progress(quiet) as bar:
-            bars = {job.label: bar.add_task(job.label, total=job.config.steps, status="queued")
+            bars = {job.label: bar.add_task(f"finetune {job.label}", total=job.config.steps,
+                                            status="queued")
                     for job in jobs}
             futures = {pool.submit(_run_job, job, tensorboard): job for job in jobs}
             pending = set(futures)
