@@ -2,7 +2,8 @@
 
 Each stage writes its own artifact under the pipeline's directory and is skipped when the
 artifact with the same id is already there, so a rerun after an interrupt goes on where it
-stopped (the training stages also resume from their checkpoints). The sizes of every scale
+stopped (the training stages also resume from their checkpoints). The five finetune runs go
+through :mod:`esc_cli.scheduler`, the scheduler ``esc study`` uses. The sizes of every scale
 live in :data:`SCALES`, each with the reason it is that size.
 """
 
