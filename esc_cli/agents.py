@@ -24,8 +24,8 @@ from esc_cli.tables import ViewTable
 from esc_cli.text import TEXT_DIM, TextTable
 
 if TYPE_CHECKING:
-    from esc_cli.finetune import Pretrained
     from esc_cli.hyper import DQNHyper
+    from esc_cli.pretrained import Pretrained
 
 
 # -- targets (Algorithm 2 and DQN) -----------------------------------------------------------

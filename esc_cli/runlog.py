@@ -11,7 +11,7 @@ from esc_cli.hyper import epsilon
 from esc_cli.tblog import ScalarLog
 
 if TYPE_CHECKING:
-    from esc_cli.finetune import Runner
+    from esc_cli.runner import Runner
 
 LOG_EVERY = 250  # env steps (per seed) between TensorBoard points of the training curves
 
