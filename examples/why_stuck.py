@@ -3,6 +3,8 @@ and the task events (a destroyed target box, wrong pick-ups) of every episode.
 
     python examples/why_stuck.py RUN [--set SET] [--episodes 50]
     python examples/why_stuck.py --random --task pickup-grey-box [--episodes 400]
+    python examples/why_stuck.py --checkpoint RUN.partial/checkpoint.pt --task goal \
+        --seeds 8 --seed 100          # a dqn run still training, at its last evaluation
 
 RUN is an esc finetune artifact with its weights. Episodes are fresh (env seeds of their
 own) and played with epsilon = 0 (``--eval-epsilon E`` plays epsilon-greedy instead);
@@ -113,11 +115,22 @@ def summarise(rows: list[dict]) -> dict:
     return out
 
 
-def run_policy(run_path: Path, set_path: Path | None, eval_epsilon: float, seed: int):
-    """The run's seeds' greedy (or epsilon-greedy) policies, one after another."""
-    from greedy_actions import load_runner
+def checkpoint_runner(path: Path, task: str, seeds: int, seed: int):
+    """A dqn Runner (default hyperparameters) holding a checkpoint's Q and tables."""
+    from esc_cli import finetune as ft
 
-    runner = load_runner(run_path, set_path)
+    config = ft.FinetuneConfig(task=task, method="dqn", seeds=seeds, eval_episodes=1,
+                               seed=seed)
+    runner = ft.Runner(config, resolve_task(task), ft.make_hyper("dqn", {}), ft.Pretrained())
+    saved = torch.load(path, weights_only=False)
+    runner.agent.load_state(saved["agent"])
+    runner.views.load_state(saved["views"])
+    runner.texts.load_state(saved["texts"])
+    return runner
+
+
+def run_policy(runner, eval_epsilon: float, seed: int):
+    """The runner's seeds' greedy (or epsilon-greedy) policies, one after another."""
     rng = np.random.default_rng(seed)
 
     def policies():
@@ -145,6 +158,9 @@ def main() -> None:
     parser.add_argument("--task", default="pickup-grey-box")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--eval-epsilon", type=float, default=0.0)
+    parser.add_argument("--checkpoint", type=Path, default=None)
+    parser.add_argument("--seeds", type=int, default=8)
+    parser.add_argument("--seed", type=int, default=100)
     args = parser.parse_args()
     with torch_threads(1):
         if args.random:
@@ -153,7 +169,13 @@ def main() -> None:
                           lambda view, text: (int(rng.integers(0, 6)), None))
             print(json.dumps({"policy": "random", "task": args.task, **result}))
             return
-        spec, policies = run_policy(args.run, args.set, args.eval_epsilon, 0)
+        if args.checkpoint is not None:
+            runner = checkpoint_runner(args.checkpoint, args.task, args.seeds, args.seed)
+        else:
+            from greedy_actions import load_runner
+
+            runner = load_runner(args.run, args.set)
+        spec, policies = run_policy(runner, args.eval_epsilon, 0)
         per_seed = [play(spec, args.episodes, policy) for policy in policies]
         keys = [k for k in per_seed[0] if isinstance(per_seed[0][k], float | int)]
         pooled = {k: round(float(np.mean([s[k] for s in per_seed])), 3) for k in keys}
@@ -162,7 +184,8 @@ def main() -> None:
         gaps = [s["stuck_q_gap"] for s in per_seed if "stuck_q_gap" in s]
         if gaps:
             pooled["stuck_q_gap_median_over_v_per_seed"] = [g["median_over_v"] for g in gaps]
-        print(json.dumps({"run": str(args.run), "eval_epsilon": args.eval_epsilon,
+        print(json.dumps({"run": str(args.run or args.checkpoint),
+                          "eval_epsilon": args.eval_epsilon,
                           "seeds": len(policies), **pooled}))
 
 
