@@ -40,6 +40,7 @@ from safetensors.torch import load_file
 from esc_cli import stopping
 from esc_cli.artifacts import Artifact, EscError, open_artifact
 from esc_cli.console import progress
+from esc_cli.rollout import ARRAYS, domain_samples
 
 BACKENDS = ("local", "ray")
 GROUPS_DIR = "groups"
@@ -153,7 +154,6 @@ class StoreWriter:
     def __init__(self, store_path: str, samples_per_domain: int):
         import zarr
 
-        from esc_cli.collect import ARRAYS
 
         group = zarr.open_group(store_path, mode="r+")
         self.arrays = {name: group[name] for name in ARRAYS}
@@ -175,7 +175,6 @@ def _collect_domain(spec: dict, config, writer, store_path: str) -> int:
     """A Ray task: one domain's samples, sent block by block to the writer (two in flight)."""
     import ray
 
-    from esc_cli.collect import domain_samples
 
     _need(Path(store_path))
     in_flight = []

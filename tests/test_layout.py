@@ -1,0 +1,77 @@
+"""The package's layout: imports point down the pipeline, never in a circle, and every
+module imports on its own (in a fresh interpreter)."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "esc_cli"
+
+
+def module_name(path: Path) -> str:
+    rel = path.relative_to(PACKAGE.parent).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def modules() -> dict[str, Path]:
+    return {module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
+
+
+def imports_of(path: Path, known: set[str]) -> set[str]:
+    """Every esc_cli module this file imports: at the top, inside functions, and under
+    TYPE_CHECKING alike (a circle through a type hint is still a circle of concerns)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        names = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+        found |= {n for n in names if n in known}
+    return found
+
+
+def test_no_import_circle():
+    mods = modules()
+    graph = {m: imports_of(p, set(mods)) - {m, "esc_cli"} for m, p in mods.items()}
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(m: str) -> list[str] | None:
+        state[m] = 1
+        path.append(m)
+        for n in sorted(graph[m]):
+            if state.get(n) == 1:
+                return path[path.index(n):] + [n]
+            if n not in state and (cycle := visit(n)):
+                return cycle
+        path.pop()
+        state[m] = 2
+        return None
+
+    for m in sorted(graph):
+        if m not in state and (cycle := visit(m)):
+            pytest.fail("import circle: " + " -> ".join(cycle))
+
+
+# one module per stage and runner (a fresh interpreter each costs ~2 s of torch's import, so
+# not all of them); each pulls in everything below it
+ON_THEIR_OWN = ("esc_cli.artifacts", "esc_cli.collect", "esc_cli.vae", "esc_cli.sf",
+                "esc_cli.embodied_set", "esc_cli.diagnose", "esc_cli.finetune",
+                "esc_cli.report", "esc_cli.study", "esc_cli.pipeline", "esc_cli.minari_io",
+                "esc_cli.cli")
+
+
+@pytest.mark.parametrize("name", ON_THEIR_OWN)
+def test_each_stage_imports_on_its_own(name):
+    result = subprocess.run([sys.executable, "-c", f"import {name}"], capture_output=True,
+                            text=True)
+    assert result.returncode == 0, result.stderr[-2000:]
