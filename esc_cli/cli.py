@@ -567,7 +567,9 @@ def import_minari(
 def pipeline(
     scale: Annotated[str, typer.Option(help="smoke (tests, ~1 min), small (~15-20 min on "
                                        "2 cores) or paper (the paper's sizes).")] = "small",
-    task: Annotated[str, typer.Option(help="Downstream task of the finetune runs.")] = "put-near",
+    task: Annotated[str | None, typer.Option(
+        help="Downstream task, in place of the scale's study's (studies/pipeline-<scale>.toml: "
+             "put-near).")] = None,
     out: Annotated[Path | None, typer.Option(help="Directory of the stages' artifacts "
                                              "(default: artifacts/pipeline-<scale>).")] = None,
     workers: Annotated[int, typer.Option(help="Processes for collect, and finetune methods "
@@ -577,7 +579,8 @@ def pipeline(
     ray_address: RayAddress = None,
     tensorboard: Tensorboard = True,
 ) -> None:
-    """Run the whole chain, collect to eval, reusing finished stages."""
+    """Run the whole chain, reusing finished stages: pre-training (collect to build-set),
+    the scale's study (studies/pipeline-<scale>.toml) on the set it built, and eval."""
     from esc_cli import pipeline as stage
 
     stage.pipeline(scale, task=task, out=out, workers=workers or os.cpu_count() or 1,
@@ -642,14 +645,20 @@ def study_report(
     out: Annotated[Path | None, typer.Option(
         help="Where the reports go: DIR/<task>/ and DIR/study.{md,json,png} (default: the "
              "study's dir).")] = None,
+    eval_epsilon: Annotated[float | None, typer.Option(
+        help="Read each run's curve scored at this epsilon (as esc eval --eval-epsilon).",
+        show_default=False)] = None,
+    min_seeds: Annotated[int, typer.Option(
+        help="Seeds per arm below which no verdict is given (as esc eval).")] = 10,
 ) -> None:
     """esc eval's report per task over the complete runs, and study.md / study.json /
     study.png across the tasks."""
+    from esc_cli.report import EvalConfig
     from esc_cli.studyfile import load_study
     from esc_cli.studyreport import report as run_report
 
     study = load_study(file)
-    run_report(study, out)
+    run_report(study, out, EvalConfig(eval_epsilon=eval_epsilon, min_seeds=min_seeds))
     target = out if out is not None else study.dir
     console.print((target / "study.md").read_text(), markup=False, highlight=False,
                   soft_wrap=True)
