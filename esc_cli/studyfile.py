@@ -40,6 +40,12 @@ Keys (anything else is refused, named):
 Each (task, arm) resolves to the :class:`~esc_cli.finetune.FinetuneConfig` that
 ``esc finetune`` would build from the same options, and to its run id, read from the set's
 lineage without loading anything: the same file gives the same ids on any machine.
+
+A program may run a study on pieces of its own (``esc pipeline`` runs its scale's study,
+``studies/pipeline-<scale>.toml``, on the set it has just built): :func:`load_study`'s
+``set_path``, ``dir`` and ``tasks`` replace the file's ``set``, ``dir`` and ``[tasks]``
+(the paths relative to the working directory, not to the file), and are checked as the
+file's are. ``runs`` may leave out ``{task}`` in a study of one task.
 """
 
 from __future__ import annotations
@@ -127,17 +133,39 @@ class Study:
         return [c for c in self.cells if c in picked]  # the file's order
 
 
-def load_study(file: Path) -> Study:
-    """Read and check a study file; every problem is one EscError naming the file and key."""
+def load_study(file: Path, set_path: Path | None = None, dir: Path | None = None,
+               tasks: dict | None = None) -> Study:
+    """Read and check a study file; every problem is one EscError naming the file and key.
+
+    ``set_path``, ``dir`` and ``tasks`` (a ``[tasks]`` table) replace the file's own."""
+    return _load(file, set_path, dir, tasks)
+
+
+def check_study(file: Path, dir: Path | None = None, tasks: dict | None = None) -> None:
+    """Every check of :func:`load_study` but the set's, for a study whose set is still to be
+    built (``esc pipeline`` checks its study before pre-training)."""
+    _load(file, None, dir, tasks, set_pending=True)
+
+
+def read_study(file: Path) -> dict:
+    """The study file's TOML as it is, unchecked (one EscError if it is not TOML)."""
     file = Path(file)
     if not file.is_file():
         raise EscError(f"{file}: no such study file")
     try:
-        data = tomllib.loads(file.read_text())
+        return tomllib.loads(file.read_text())
     except tomllib.TOMLDecodeError as err:
         raise EscError(f"{file}: not valid TOML: {err}") from None
     except UnicodeDecodeError:
         raise EscError(f"{file}: not a text file; a study file is TOML") from None
+
+
+def _load(file: Path, set_path: Path | None, dir: Path | None, tasks_override: dict | None,
+          set_pending: bool = False) -> Study:
+    file = Path(file)
+    data = read_study(file)
+    if tasks_override is not None:
+        data["tasks"] = tasks_override
 
     def fail(where: str, what: str) -> EscError:
         return EscError(f"{file}: {where}: {what}")
@@ -171,17 +199,21 @@ def load_study(file: Path) -> Study:
                            f"tasks: {', '.join(tasks)}")
 
     root = file.parent
-    study_dir = Path(os.path.normpath(root / data.get("dir", name)))
+    study_dir = (Path(dir) if dir is not None
+                 else Path(os.path.normpath(root / data.get("dir", name))))
     runs, reports = data.get("runs", RUNS_TEMPLATE), data.get("reports", REPORTS_TEMPLATE)
-    for key, template, fields in (("runs", runs, ("task", "arm")),
-                                  ("reports", reports, ("task",))):
-        names = " and ".join("{" + f + "}" for f in fields)
+    # a study of one task may lay its runs out by arm alone (esc pipeline's runs/<method>)
+    needed = ("arm",) if len(tasks) == 1 else ("task", "arm")
+    for key, template, fields, must in (("runs", runs, ("task", "arm"), needed),
+                                        ("reports", reports, ("task",), ("task",))):
         try:
             filled = template.format(**{f: f"<{f}>" for f in fields})
         except (KeyError, IndexError, ValueError):
-            raise fail(key, f"{template!r}: may name only {names}") from None
-        if not all(f"<{f}>" in filled for f in fields):
-            raise fail(key, f"{template!r}: must name {names}")
+            raise fail(key, f"{template!r}: may name only "
+                       f"{' and '.join('{' + f + '}' for f in fields)}") from None
+        if not all(f"<{f}>" in filled for f in must):
+            raise fail(key, f"{template!r}: must name "
+                       f"{' and '.join('{' + f + '}' for f in must)}")
 
     for task, table in tasks.items():  # the name first (a registered id takes no sizes)
         try:
@@ -190,7 +222,7 @@ def load_study(file: Path) -> Study:
                          table.get("max_episode_steps"))
         except EscError as err:
             raise fail(f"tasks.{task}", _keys(str(err))) from None
-    set_art = _open_set(data, arms, root, fail)
+    set_art = None if set_pending else _open_set(data, arms, root, set_path, fail)
     work = WORK_ROOT / name
     cells = []
     for task, task_table in tasks.items():
@@ -198,7 +230,7 @@ def load_study(file: Path) -> Study:
         for arm, arm_table in arms.items():
             if task not in arm_table.get("tasks", tasks):
                 continue
-            cell = _cell(data, task, task_table, arm, arm_table, set_art, fail)
+            cell = _cell(data, task, task_table, arm, arm_table, set_art, set_pending, fail)
             cell = Cell(task, arm, *cell, kept=study_dir / runs.format(task=task, arm=arm),
                         work=work / task / arm)
             label = run_label(cell.run_config)
@@ -233,16 +265,18 @@ def _check_keys(table: dict, known: dict, where: str, fail) -> None:
                        f"{value!r}: expected {want}")
 
 
-def _open_set(data: dict, arms: dict, root: Path, fail) -> Artifact | None:
+def _open_set(data: dict, arms: dict, root: Path, set_path: Path | None,
+              fail) -> Artifact | None:
     """The set, if an arm needs one: it must exist and pass open's checks, its sf with it."""
     needs = [a for a, t in arms.items() if t["method"] in NEEDS_SET]
     if not needs:
         return None
-    if "set" not in data:
+    if "set" not in data and set_path is None:
         raise fail("set", f"missing; arms.{needs[0]} ({arms[needs[0]]['method']}) needs a set "
                    "artifact (esc build-set): set = \"path/to/set\", relative to the file")
     try:
-        set_art = open_artifact(root / data["set"], kind="set")
+        set_art = open_artifact(Path(set_path) if set_path is not None else root / data["set"],
+                                kind="set")
         set_art.input_artifact("sf")
     except EscError as err:
         raise fail("set", str(err)) from None
@@ -250,8 +284,9 @@ def _open_set(data: dict, arms: dict, root: Path, fail) -> Artifact | None:
 
 
 def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
-          set_art: Artifact | None, fail) -> tuple:
-    """(config, run config, id, set path) of one (task, arm)."""
+          set_art: Artifact | None, set_pending: bool, fail) -> tuple:
+    """(config, run config, id, set path) of one (task, arm); no id (``""``) while the set
+    is still to be built."""
     layers = (data, task_table, arm_table)
     options = {k: v for layer in layers for k, v in layer.items() if k in RUN_OPTIONS}
     method = arm_table["method"]
@@ -278,7 +313,8 @@ def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
     except EscError as err:
         raise fail(f"{task}/{arm}", _keys(str(err))) from None
     set_path = set_art.path if set_art is not None and method in NEEDS_SET else None
-    run_id = artifact_id("run", manifest_config, input_ids(method, set_art))
+    run_id = "" if set_pending else artifact_id("run", manifest_config,
+                                                 input_ids(method, set_art))
     return config, manifest_config, run_id, set_path
 
 
