@@ -112,14 +112,14 @@ def test_new_options_at_default_keep_every_kept_runs_id():
     for path in sorted((ROOT / "docs/verdict/runs").glob("*/*/manifest.json")):
         manifest = json.loads(path.read_text())
         c = manifest["config"]
-        hyper = make_hyper(c["method"], {k: v for k, v in c["hyper"].items()})
-        assert json.loads(json.dumps(hyper_config(hyper))) == c["hyper"], path
+        hyper = make_hyper(c["method"], dict(c.get("hyper", {})))  # random has none
+        assert json.loads(json.dumps(hyper_config(hyper))) == c.get("hyper", {}), path
         params = c["task_params"]
         config = ft.FinetuneConfig(
             task=c["task"], method=c["method"], seeds=c["seeds"], steps=c["steps"],
             eval_every=c["eval_every"], eval_episodes=c["eval_episodes"], seed=c["seed"],
             room_size=params["size"], boxes=params["boxes"], max_episode_steps=params[
-                "max_steps"], hyper=c["hyper"], precision=c["precision"],
+                "max_steps"], hyper=c.get("hyper", {}), precision=c.get("precision", "fp32"),
             eval_epsilon=c.get("eval_epsilon", 0.0))
         spec = resolve_task(config.task, config.room_size, config.boxes,
                             config.max_episode_steps)

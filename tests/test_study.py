@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from test_signals import descendants  # noqa: E402 (the same /proc walk)
 from typer.testing import CliRunner
 
 from esc_cli.artifacts import open_artifact, verify_one
@@ -76,24 +77,6 @@ def states(file: Path, cwd: Path) -> dict[str, str]:
 def curves(kept: Path) -> dict[str, str]:
     return {arm.name: (arm / "curves.csv").read_text()
             for arm in sorted((kept / "runs" / "put-near").iterdir())}
-
-
-def descendants(pid: int) -> set[int]:
-    """Every live process below ``pid``, from /proc."""
-    parents: dict[int, int] = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if fields[0] != "Z":
-                parents[int(entry.name)] = int(fields[1])
-    found, frontier = set(), {pid}
-    while frontier:
-        frontier = {child for child, parent in parents.items() if parent in frontier}
-        found |= frontier
-    return found
 
 
 def wait_for(condition, timeout: float, what: str):

@@ -7,6 +7,7 @@ import csv
 import numpy as np
 import pytest
 import torch
+from test_protocol import fixed_batch  # noqa: E402 (one hand-built batch for both)
 from typer.testing import CliRunner
 
 from esc_cli import agents
@@ -40,12 +41,10 @@ def rows_of(path, seed=None):
 
 
 def batch(n=2, b=6, seed=0):
-    gen = torch.Generator().manual_seed(seed)
-    return {"reward": torch.rand(n, b, generator=gen),
-            "terminated": (torch.rand(n, b, generator=gen) < 0.3).float(),
-            "q_next": torch.randn(n, b, 6, generator=gen),
-            "next_protos": torch.randint(0, 5, (n, b, 6), generator=gen),
-            "v": torch.randn(5, generator=gen)}
+    """A hand-built batch (test_protocol's), its V_proj table named ``v``."""
+    f = fixed_batch(n, b, seed)
+    f["v"] = f.pop("v_table")
+    return f
 
 
 # -- the annealed mix ----------------------------------------------------------------------
