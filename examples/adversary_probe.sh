@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Issue 23, item 7: does the domain adversary lower the domain probe on psi? At the small
+# measurement scale (10 domains x 5k samples, VAE 2k steps, SF 3k steps), 3 SF seeds at each
+# lambda_u in {0, 1, 10}; prints one line per run: lambda_u, seed, the fresh probe on psi and
+# on phi, the adversary's own accuracy (chance = 1/10).
+set -euo pipefail
+OUT=${OUT:-artifacts/adversary}
+esc collect --domains 10 --samples-per-domain 5000 --episode-length 100 --workers 1 --out $OUT/dataset --json > /dev/null
+esc train-vae --dataset $OUT/dataset --steps 2000 --threads 1 --no-tensorboard --out $OUT/vae --json > /dev/null
+for lu in 0 1 10; do
+  for seed in 0 1 2; do
+    esc train-sf --dataset $OUT/dataset --vae $OUT/vae --steps 3000 --lambda-u $lu --seed $seed \
+      --threads 1 --no-tensorboard --out $OUT/sf-lu$lu-s$seed --json > /dev/null
+    python -c "import json; m=json.load(open('$OUT/sf-lu$lu-s$seed/manifest.json'))['metrics']; print($lu, $seed, m['domain_probe_accuracy'], m['domain_probe_accuracy_phi'], m['adversary_accuracy'], m.get('train_adv_acc_last'))"
+  done
+done
