@@ -11,11 +11,10 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-from test_signals import descendants  # noqa: E402 (the same /proc walk)
+from test_signals import descendants, wait_for  # noqa: E402 (the same helpers)
 from typer.testing import CliRunner
 
 from esc_cli.artifacts import open_artifact, verify_one
@@ -77,15 +76,6 @@ def states(file: Path, cwd: Path) -> dict[str, str]:
 def curves(kept: Path) -> dict[str, str]:
     return {arm.name: (arm / "curves.csv").read_text()
             for arm in sorted((kept / "runs" / "put-near").iterdir())}
-
-
-def wait_for(condition, timeout: float, what: str):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if value := condition():
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture(scope="module")
