@@ -17,6 +17,11 @@ cached and batched across seeds).
 (dqn, and dqn-embodied with ``--set``), N seeds: env steps/s end to end, and one update
 (Q's forward, backward and Adam step on one batch) alone, with ``torch.autocast`` as a third
 column for the route the flag did not take.
+``--text`` times the text input's two routes at the defaults of ``esc finetune --method dqn``
+on ``--text-task`` (pickup-grey-box), N seeds: the first layer projecting each distinct text
+once (``TextInput``, today's route) against the previous one, every row's 384 text numbers
+joined to x before one matmul (reproduced by handing Q the joined tensor). Env steps/s end
+to end and one update alone; the ratio is the speedup.
 Evaluation is not timed (one 1-episode evaluation at the end, subtracted). Each timing is
 the best of ``--repeats`` runs (the machine is shared: the fastest run is the least
 disturbed one).
@@ -25,6 +30,7 @@ disturbed one).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import random
 import time
@@ -36,6 +42,7 @@ import torch
 from torch import nn
 
 from esc_cli import finetune as ft
+from esc_cli.agents import Agent
 from esc_cli.networks import torch_threads
 from esc_cli.tasks import resolve_task
 
@@ -118,17 +125,54 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--precision", action="store_true",
                         help="time fp32 against bf16 at the put-near defaults instead")
+    parser.add_argument("--text", action="store_true",
+                        help="time the text input projected once per text against joined")
+    parser.add_argument("--text-task", default="pickup-grey-box")
     args = parser.parse_args()
     with torch_threads(args.threads):
-        precision_cases(args) if args.precision else run_cases(args)
+        if args.text:
+            text_cases(args)
+        else:
+            precision_cases(args) if args.precision else run_cases(args)
+
+
+@contextlib.contextmanager
+def joined_text_input():
+    """The previous route: Q's input as one (N, B, 147 + 384) tensor, text joined to x."""
+    projected = Agent.inputs
+
+    def joined(self, *args):
+        inputs = projected(self, *args)
+        return inputs.joined() if hasattr(inputs, "joined") else inputs
+
+    Agent.inputs = joined
+    try:
+        yield
+    finally:
+        Agent.inputs = projected
+
+
+def text_cases(args: argparse.Namespace) -> None:
+    row = {"task": args.text_task, "method": "dqn", "seeds": args.seeds, "steps": args.steps,
+           "threads": args.threads}
+    for route in ("joined", "projected"):
+        with joined_text_input() if route == "joined" else contextlib.nullcontext():
+            _, rate = min(esc_run(args.text_task, "dqn", args.seeds, args.steps, {})
+                          for _ in range(args.repeats))
+            row[f"{route}_steps_per_s"] = round(rate, 1)
+            row[f"{route}_update_ms"] = round(update_ms("dqn", args.seeds, "fp32", None,
+                                                        task=args.text_task), 2)
+    row["end_to_end_ratio"] = round(row["projected_steps_per_s"] / row["joined_steps_per_s"], 2)
+    row["update_ratio"] = round(row["joined_update_ms"] / row["projected_update_ms"], 2)
+    print(json.dumps(row), flush=True)
 
 
 def update_ms(method: str, seeds: int, precision: str, set_path: str | None,
-              autocast: bool = False, updates: int = 100) -> float:
+              autocast: bool = False, updates: int = 100, task: str = "put-near") -> float:
     """Milliseconds of one Agent.update on a fixed replay batch (best of 3 blocks)."""
-    config = ft.FinetuneConfig(task="put-near", method=method, seeds=seeds, steps=2000,
+    config = ft.FinetuneConfig(task=task, method=method, seeds=seeds, steps=2000,
                                eval_every=2000, eval_episodes=1, precision=precision)
-    runner = ft.Runner(config, resolve_task("put-near"), ft.make_hyper(method),
+    runner = ft.Runner(config, resolve_task(task), ft.make_hyper(method),
                        ft.open_pretrained(method, set_path))
     for t in range(1000):  # fill the replay with real transitions
         runner.env_step(runner.act(t))

@@ -19,7 +19,7 @@ from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
 
 from esc_cli.domains import N_ACTIONS, VIEW
 from esc_cli.hyper import annealed
-from esc_cli.qnets import BatchedMLP, per_seed_loss
+from esc_cli.qnets import BatchedMLP, TextInput, per_seed_loss
 from esc_cli.tables import ViewTable
 from esc_cli.text import TEXT_DIM, TextTable
 
@@ -154,8 +154,9 @@ class Agent:
                                           fused=True)
 
     def inputs(self, obs_views: torch.Tensor | None, obs_ids: torch.Tensor | None,
-               text_ids: torch.Tensor) -> torch.Tensor:
-        """Q's input (N, B, in): x (or phi_VAE(x)) then z; obs ids or raw views (N, B, 7, 7, 3)."""
+               text_ids: torch.Tensor) -> torch.Tensor | TextInput:
+        """Q's input (N, B, in): x (or phi_VAE(x)) then z, as a :class:`TextInput` (x and
+        z's table rows) where there is text; obs ids or raw views (N, B, 7, 7, 3)."""
         if self.method == "dqn-vae":
             x = self.views.values["phi"][obs_ids]  # (N, B, d)
         else:
@@ -163,7 +164,7 @@ class Agent:
             x = encode_views(views, self.hyper.obs_encoding)  # (N, B, 147) or (N, B, 980)
         if self.texts is None:
             return x
-        return torch.cat([x, self.texts.vectors[text_ids]], dim=-1)  # (N, B, 147 + 384)
+        return TextInput(x, text_ids, self.texts.vectors)  # (N, B, 147) and (N, B) ids
 
     def v_vectors(self) -> torch.Tensor:
         """What V_proj's keys index: the prototypes (K, d), or with ``v_input=psi`` every

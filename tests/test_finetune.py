@@ -259,7 +259,7 @@ def test_er_buffer_holds_the_whole_pretraining_dataset(tiny_set, tiny_dataset, m
     for t in range(40):
         r.env_step(r.act(t))
     batch = r.sample()  # 2 x 8 rows of 2,100 + 40: nearly all from the dataset
-    x = batch["input"][..., :147].to(torch.uint8).view(2, -1, 7, 7, 3)
+    x = batch["input"].x.to(torch.uint8).view(2, -1, 7, 7, 3)
     rows = {bytes(o.numpy().tobytes()) + bytes([a]) for o, a in
             zip(everything["obs"][0], everything["action"][0].tolist(), strict=True)}
     found = [bytes(x[i, j].numpy().tobytes()) + bytes([int(batch["action"][i, j])]) in rows

@@ -36,7 +36,8 @@ def test_bf16_forward_is_the_fp32_network_rounded_to_bfloat16():
 
 def test_bf16_gradients_reach_the_float32_master_weights():
     bf16, fp32 = nets()
-    x, y = torch.randn(3, 16, 40), torch.randn(3, 16)
+    gen = torch.Generator().manual_seed(0)  # the same batch whichever tests ran before
+    x, y = torch.randn(3, 16, 40, generator=gen), torch.randn(3, 16, generator=gen)
     for net in (bf16, fp32):
         per_seed_mse(net(x)[..., 0], y).backward()
     for (name, p), q in zip(bf16.named_parameters(), fp32.parameters(), strict=True):
