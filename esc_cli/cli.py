@@ -294,6 +294,12 @@ def train_sf(
     ),
     tau: Annotated[float, typer.Option(help="Polyak rate of the target network.")] = 0.01,
     hidden: Annotated[int, typer.Option(help="Width of the psi MLP layers.")] = 256,
+    adversary_norm: Annotated[bool, typer.Option(
+        help="Ours: the adversary sees psi standardised (BatchNorm), as a domain probe.")
+    ] = False,
+    adversary_steps: Annotated[int, typer.Option(
+        help="Ours: the adversary's own steps per psi step (1: the paper's joint step).")
+    ] = 1,
     holdout: Holdout = 0.1,
     seed: Annotated[int, typer.Option(help="Seed of init, batches and shuffles.")] = 0,
     device: Device = "cpu",
@@ -312,8 +318,8 @@ def train_sf(
     config = stage.SFConfig(gamma=gamma, cumulant=cumulant, lambda_u=lambda_u,
                             lambda_l=lambda_l, steps=steps,
                             batch_size=batch_size, lr=lr, head_lr=head_lr, tau=tau,
-                            hidden=hidden,
-                            holdout=holdout, seed=seed)
+                            hidden=hidden, adversary_norm=adversary_norm,
+                            adversary_steps=adversary_steps, holdout=holdout, seed=seed)
     artifact, skipped = stage.train_sf(
         config, dataset, vae, out=out, device=device, checkpoint_every=checkpoint_every,
         resume=resume, force=force, quiet=as_json, threads=threads, tensorboard=tensorboard,

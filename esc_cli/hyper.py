@@ -7,16 +7,10 @@ two ablations of ours (``v_input``, ``q_target_mix``) whose defaults are Algorit
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 
 from esc_cli.artifacts import EscError
-
-
-def added(default):
-    """A field added after runs were kept: left out of the run's config (and so of its id)
-    while it holds its default, so every run made before it keeps its id."""
-    return field(default=default, metadata={"omit_default": True})
-
+from esc_cli.configfields import added, recorded
 
 LOSSES = ("mse", "huber")
 OBS_ENCODINGS = ("raw", "onehot")
@@ -136,12 +130,8 @@ def parse_bool(value) -> bool:
 
 def hyper_config(hyper: DQNHyper) -> dict:
     """The hyperparameters as the run's config records them: every field, except the fields
-    added later (:func:`added`) that hold their default."""
-    values = asdict(hyper)
-    for f in fields(hyper):
-        if f.metadata.get("omit_default") and values[f.name] == f.default:
-            del values[f.name]
-    return values
+    added later (:func:`esc_cli.configfields.added`) that hold their default."""
+    return recorded(hyper)
 
 
 def _check_hyper(h: DQNHyper) -> None:

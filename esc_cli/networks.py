@@ -135,14 +135,18 @@ class SFNet(nn.Module):
 
 
 class DomainClassifier(nn.Module):
-    """q(Y | psi): logits over the M domains."""
+    """q(Y | psi): logits over the M domains. ``standardise``: its input first goes through
+    a BatchNorm without affine parameters (the batch's mean and std in training, running
+    ones in eval), the view a domain probe has; the gradient reaches psi through it."""
 
-    def __init__(self, latent_dim: int, n_domains: int, hidden: int = 128):
+    def __init__(self, latent_dim: int, n_domains: int, hidden: int = 128,
+                 standardise: bool = False):
         super().__init__()
+        self.norm = nn.BatchNorm1d(latent_dim, affine=False) if standardise else nn.Identity()
         self.net = mlp([latent_dim, hidden, hidden, n_domains])
 
     def forward(self, psi: torch.Tensor) -> torch.Tensor:  # (B,d) -> (B,M)
-        return self.net(psi)
+        return self.net(self.norm(psi))
 
 
 class JSDDiscriminator(nn.Module):

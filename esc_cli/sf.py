@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from safetensors.torch import save_file
 
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
+from esc_cli.configfields import added, recorded
 from esc_cli.console import progress
 from esc_cli.data import OBS_SHAPE, LoaderState, RandomBatches, open_dataset
 from esc_cli.networks import (
@@ -85,9 +86,14 @@ class SFConfig:
     seed: int = 0
     holdout: float = 0.1
     eval_per_domain: int = 500
+    # ours, not the paper's (issue 23 item 7), each recorded only when set: the adversary
+    # sees psi standardised (a probe's view), and takes this many steps per psi step
+    adversary_norm: bool = added(False)
+    adversary_steps: int = added(1)
 
     def validate(self) -> None:
-        for name in ("steps", "batch_size", "hidden", "head_hidden", "eval_per_domain"):
+        for name in ("steps", "batch_size", "hidden", "head_hidden", "eval_per_domain",
+                     "adversary_steps"):
             if getattr(self, name) < 1:
                 raise EscError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be at "
                                "least 1")
@@ -183,6 +189,20 @@ def step_losses(heads: Heads, phi: torch.Tensor, batch: dict, config: SFConfig,
     accuracy = (logits.argmax(-1) == domain).float().mean()
     return total, {"td": td.item(), "adv_ce": adversary.item(), "mi": mi.item(),
                    "adv_acc": accuracy.item()}
+
+
+def train_adversary(heads: Heads, batch: dict, config: SFConfig,
+                    optimizer: torch.optim.Optimizer) -> None:
+    """``adversary_steps`` > 1 (ours): the domain classifier's own steps on this batch's
+    z = (1 - gamma) psi, detached, before psi's step; a best response to the current psi.
+    (With one step, the classifier learns inside the joint step, as the paper has it.)"""
+    with torch.no_grad():
+        z = (1.0 - config.gamma) * heads.sf.psi(batch["obs"], batch["action"])  # (B,d)
+    domain = batch["domain"].long()
+    for _ in range(config.adversary_steps):
+        optimizer.zero_grad()
+        F.cross_entropy(heads.classifier(z), domain).backward()
+        optimizer.step()
 
 
 def polyak(target: torch.nn.Module, online: torch.nn.Module, tau: float) -> None:
@@ -288,7 +308,7 @@ def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path 
     n_domains, per_domain, train_ranges, heldout = dataset_layout(ds, config.holdout)
     vae_net = load_vae(vae_artifact, device=str(dev))
     latent_dim = vae_net.latent_dim
-    full_config = {**asdict(config), "latent_dim": latent_dim, "n_domains": n_domains,
+    full_config = {**recorded(config), "latent_dim": latent_dim, "n_domains": n_domains,
                    "n_actions": N_ACTIONS}
     writer = ArtifactWriter("sf", full_config, inputs={"dataset": ds, "vae": vae_artifact},
                             out=out, force=force,
@@ -305,15 +325,20 @@ def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path 
     torch.manual_seed(config.seed)
     sf = SFNet(latent_dim, config.hidden).to(dev)
     heads = Heads(sf=sf, target=copy.deepcopy(sf).requires_grad_(False),
-                  classifier=DomainClassifier(latent_dim, n_domains, config.head_hidden).to(dev),
+                  classifier=DomainClassifier(latent_dim, n_domains, config.head_hidden,
+                                              config.adversary_norm).to(dev),
                   discriminator=JSDDiscriminator(latent_dim, config.head_hidden).to(dev))
     trained_nets = {"sf": heads.sf, "classifier": heads.classifier,
                     "discriminator": heads.discriminator}
+    own_steps = config.adversary_steps > 1  # the classifier then learns in its own steps
+    heads_in_joint_step = [*([] if own_steps else heads.classifier.parameters()),
+                           *heads.discriminator.parameters()]
     optimizer = torch.optim.Adam([
         {"params": heads.sf.parameters(), "lr": config.lr},
-        {"params": [*heads.classifier.parameters(), *heads.discriminator.parameters()],
-         "lr": config.head_lr},
+        {"params": heads_in_joint_step, "lr": config.head_lr},
     ])
+    adversary_opt = (torch.optim.Adam(heads.classifier.parameters(), lr=config.head_lr)
+                     if own_steps else None)
     shuffle_gen = torch.Generator().manual_seed(config.seed)
     step = 0
     if can_resume and checkpoint.is_file():
@@ -322,6 +347,8 @@ def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path 
             net.load_state_dict(saved[name])
         heads.target.load_state_dict(saved["target"])
         optimizer.load_state_dict(saved["optimizer"])
+        if adversary_opt is not None:
+            adversary_opt.load_state_dict(saved["adversary_optimizer"])
         step = saved["step"]
         loader.state = LoaderState(**saved["loader"])
         set_rng_state(saved["rng"], dev)
@@ -339,6 +366,8 @@ def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path 
         while step < config.steps:
             batch = to_tensor(next(batches), dev)
             phi = vae_net.encode_mean(cumulant_views(batch, config.cumulant))  # (B,d), frozen
+            if adversary_opt is not None:
+                train_adversary(heads, batch, config, adversary_opt)
             loss, parts = step_losses(heads, phi, batch, config, shuffle_gen)
             optimizer.zero_grad()
             loss.backward()
@@ -362,7 +391,9 @@ def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path 
                     **{name: net.state_dict() for name, net in trained_nets.items()},
                     "target": heads.target.state_dict(), "optimizer": optimizer.state_dict(),
                     "step": step, "loader": asdict(loader.state), "rng": rng_state(dev),
-                    "shuffle_rng": shuffle_gen.get_state()})
+                    "shuffle_rng": shuffle_gen.get_state(),
+                    **({"adversary_optimizer": adversary_opt.state_dict()}
+                       if adversary_opt is not None else {})})
         batches.close()
         seconds = time.perf_counter() - t0
         held = read_ranges(group, eval_ranges(heldout, config.eval_per_domain), FIELDS)

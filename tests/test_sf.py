@@ -288,6 +288,7 @@ def assert_refused(args, text, out):
     (["--tau", "0"], "--tau 0"),
     (["--checkpoint-every", "0"], "--checkpoint-every 0"),
     (["--cumulant", "previous"], "--cumulant previous"),
+    (["--adversary-steps", "0"], "--adversary-steps 0"),
 ])
 def test_nonsense_sizes_are_refused(tiny_dataset, tiny_vae, tmp_path, args, text):
     assert_refused(["--dataset", tiny_dataset.path, "--vae", tiny_vae.path, *args], text,
@@ -312,3 +313,47 @@ def test_wrong_kind_or_incomplete_inputs_are_refused(tiny_dataset, tiny_vae, tin
     (unfinished / "manifest.json").unlink()
     assert_refused(["--dataset", tiny_dataset.path, "--vae", unfinished], "no manifest.json",
                    out)
+
+
+def test_the_adversary_options_keep_old_ids_and_are_recorded_when_set(tiny_sf):
+    """adversary_norm / adversary_steps (ours) are left out of the config at their defaults,
+    so the sf artifacts made before them (the shipped paper set's included) keep their ids."""
+    assert "adversary_norm" not in tiny_sf.config and "adversary_steps" not in tiny_sf.config
+    from esc_cli.configfields import recorded
+    values = recorded(dataclasses.replace(TINY, adversary_norm=True, adversary_steps=3))
+    assert values["adversary_norm"] is True and values["adversary_steps"] == 3
+
+
+def test_a_standardising_adversary_sees_psi_up_to_its_scale():
+    """With adversary_norm the classifier's logits do not change when psi is scaled and
+    shifted (the probe's view: standardised inputs), and its gradient still reaches psi."""
+    torch.manual_seed(0)
+    classifier = DomainClassifier(6, 4, 16, standardise=True)
+    psi = torch.randn(32, 6, requires_grad=True)
+    logits = classifier(psi)
+    assert torch.allclose(classifier(psi * 20 + 3), logits, atol=1e-4)
+    logits.sum().backward()
+    assert psi.grad is not None and psi.grad.abs().sum() > 0
+
+
+def test_own_adversary_steps_fit_the_classifier_and_resume_exactly(tiny_dataset, tiny_vae,
+                                                                    tmp_path, monkeypatch):
+    """adversary_steps=4 with adversary_norm: the stage trains (its own optimizer for the
+    classifier, checkpointed with it), and an interrupted run resumes to the same weights."""
+    config = dataclasses.replace(TINY, adversary_norm=True, adversary_steps=4)
+    whole, _ = train(tiny_dataset, tiny_vae, tmp_path / "whole", config)
+    assert whole.config["adversary_steps"] == 4
+    out = tmp_path / "cut"
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as patch:
+        patch.setattr(sf_stage, "evaluate", interrupt)
+        with pytest.raises(KeyboardInterrupt):
+            train(tiny_dataset, tiny_vae, out, config, checkpoint_every=25)
+    resumed, _ = train(tiny_dataset, tiny_vae, out, config, checkpoint_every=25, resume=True)
+    assert resumed.metrics["steps_resumed_from"] == 25 and resumed.id == whole.id
+    a = load_file(str(whole.path / "model.safetensors"))
+    b = load_file(str(resumed.path / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
