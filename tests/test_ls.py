@@ -16,6 +16,8 @@ from esc_cli.cli import app
 from esc_cli.finetune import METHODS
 from esc_cli.networks import torch_threads
 
+pytestmark = pytest.mark.xdist_group("smoke_pipeline")  # built once, on one worker
+
 runner = CliRunner()
 WIDE = {"COLUMNS": "250"}  # the table's cells do not fold
 

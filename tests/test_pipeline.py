@@ -15,6 +15,8 @@ from esc_cli.cli import app
 from esc_cli.finetune import METHODS
 from esc_cli.studyfile import load_study
 
+pytestmark = pytest.mark.xdist_group("smoke_pipeline")  # built once, on one worker
+
 runner = CliRunner()
 STAGES = ("dataset", "vae", "sf", "set", "report")
 

@@ -5,6 +5,7 @@ command (finetune: with --resume) finishes the job."""
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -93,26 +94,38 @@ def test_sigterm_to_collect_ends_its_workers_and_the_same_command_finishes(tmp_p
     assert verify_one(out).ok
 
 
-def test_sigterm_to_pipeline_ends_its_finetune_workers_and_the_same_command_finishes(tmp_path):
-    out = tmp_path / "pipe"
+@pytest.mark.xdist_group("smoke_pipeline")  # the worker that builds the pipeline once
+def test_sigterm_to_pipeline_ends_its_finetune_workers_and_the_same_command_finishes(
+        tmp_path, smoke_pipeline):
+    out = tmp_path / "pipe"  # the session's pipeline without its runs: it goes to finetune
+    shutil.copytree(smoke_pipeline[0], out, ignore=lambda d, names: [
+        n for n in names if Path(d) == smoke_pipeline[0] and n in ("runs", "report")])
     command = [*ESC, "pipeline", "--scale", "smoke", "--workers", "2", "--no-tensorboard",
                "--out", str(out)]
     runs = out / "runs"
 
-    def ready(pid):  # the finetune workers are training (a run's partial directory exists)
-        started = runs.is_dir() and any(p.name.endswith(".partial") for p in runs.iterdir())
+    def ready(pid):  # 3 of the 5 runs are done and the finetune workers train the other 2
+        if not runs.is_dir():
+            return None
+        names = [p.name for p in runs.iterdir()]
+        done = sum(not n.startswith(".") for n in names)
+        started = any(n.endswith(".partial") for n in names)
         children = descendants(pid)
-        return children if started and len(children) >= 2 else None
+        return children if done >= 3 and started and len(children) >= 2 else None
 
     code, output, children = terminate_when(command, ready, timeout=240)
     assert code == 143, output
     assert "interrupted (SIGTERM)" in output and "Traceback" not in output
     wait_for(lambda: not alive(children), 10, "the finetune workers to end")
     assert not (out / "report").exists()
+    kept = {p.name: (p / "manifest.json").read_bytes() for p in runs.iterdir()
+            if not p.name.startswith(".")}
 
     done = subprocess.run(command, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert open_artifact(out / "report").kind == "report"
+    for name, manifest in kept.items():  # the finished runs were kept, not trained again
+        assert (runs / name / "manifest.json").read_bytes() == manifest, name
 
 
 def test_sigterm_to_a_ray_finetune_ends_its_tasks_and_ray_and_resume_finishes(tmp_path):

@@ -19,6 +19,8 @@ from esc_cli.sf import SFConfig, train_sf
 from esc_cli.tblog import TB_DIR
 from esc_cli.vae import VAEConfig, train_vae
 
+pytestmark = pytest.mark.xdist_group("smoke_pipeline")  # built once, on one worker
+
 runner = CliRunner()
 VAE = VAEConfig(latent_dim=4, hidden=16, steps=120, batch_size=32, eval_per_domain=20)
 SF = SFConfig(steps=120, batch_size=32, hidden=16, head_hidden=8, eval_per_domain=20)
