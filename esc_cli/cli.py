@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import sys
@@ -10,11 +9,35 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.markup import escape
 
 from esc_cli import stopping
-from esc_cli.artifacts import EscError, abandon_open_writers, open_artifact, verify_inputs
-from esc_cli.console import console, pairs_table, report, summary_table, verify_table
+from esc_cli.artifacts import EscError, open_artifact
+from esc_cli.clicommon import (
+    Backend,
+    BatchSize,
+    Boxes,
+    CheckpointEvery,
+    DatasetIn,
+    Device,
+    Force,
+    Holdout,
+    Json,
+    MaxEpisodeSteps,
+    Out,
+    RayAddress,
+    Resume,
+    RoomSize,
+    Steps,
+    Task,
+    Tensorboard,
+    Threads,
+    VerifyInputs,
+    user_errors,
+    verifies,
+)
+from esc_cli.climinari import export_app, import_app
+from esc_cli.clistudy import study_app
+from esc_cli.console import console, report, summary_table, verify_table
 from esc_cli.protocol import expand, parse_epsilons
 from esc_cli.raybackend import check_backend, finetune_runs
 
@@ -25,112 +48,9 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-Out = Annotated[
-    Path | None,
-    typer.Option(help="Artifact directory to write (default: artifacts/<kind>/<id[:12]>)."),
-]
-Force = Annotated[bool, typer.Option(help="Redo the stage even if --out holds this artifact.")]
-Json = Annotated[bool, typer.Option("--json", help="Print the manifest as JSON on stdout.")]
-Device = Annotated[str, typer.Option(help="Torch device: cpu, or cuda when present.")]
-# options the two training stages share
-DatasetIn = Annotated[Path, typer.Option("--dataset", help="A dataset artifact (esc collect).")]
-Steps = Annotated[int, typer.Option(help="Gradient steps.")]
-BatchSize = Annotated[int, typer.Option(help="Samples per mini-batch.")]
-Holdout = Annotated[float, typer.Option(help="Held-out fraction of each domain.")]
-CheckpointEvery = Annotated[int, typer.Option(help="Steps between checkpoints.")]
-Resume = Annotated[bool, typer.Option(help="Continue an interrupted run.")]
-Threads = Annotated[int, typer.Option(help="Torch CPU threads (0: torch's default).")]
-# the task options finetune and diagnose share
-Task = Annotated[str, typer.Option(
-    help="goal, pickup-grey-box, put-near, or a registered MiniGrid/BabyAI id.")]
-RoomSize = Annotated[int | None, typer.Option(
-    help="Grid size with walls, for goal / pickup-grey-box / put-near (default 8/6/6).")]
-Boxes = Annotated[int | None, typer.Option(help="put-near: coloured boxes (default 1).")]
-MaxEpisodeSteps = Annotated[int | None, typer.Option(
-    help="Built-in tasks: steps per episode (default 100).")]
-Backend = Annotated[str, typer.Option(
-    help="local (this machine's processes) or ray (Ray tasks: pip install -e '.[ray]').")]
-RayAddress = Annotated[str | None, typer.Option(
-    help="--backend ray: auto or HOST:PORT joins a cluster (default: a local Ray instance).")]
-VerifyInputs = Annotated[bool, typer.Option(
-    "--verify-inputs",
-    help="First re-hash every input artifact and its lineage (as esc verify --inputs).")]
-
-
-MinariPath = Annotated[Path | None, typer.Option(
-    help="Minari's datasets directory (default: $MINARI_DATASETS_PATH, else ~/.minari/datasets).")]
-Tensorboard = Annotated[bool, typer.Option(
-    "--tensorboard/--no-tensorboard",
-    help="Write TensorBoard event files into the artifact's tensorboard/ directory.")]
-
-
-# how to go on after an interrupt, by command (the default: the same command again)
-RESUME_HINTS = {
-    "finetune": "the same command with --resume goes on from the last evaluation's checkpoint",
-    "train_vae": "the same command with --resume goes on from the last checkpoint",
-    "train_sf": "the same command with --resume goes on from the last checkpoint",
-}
-
-
-def user_errors(fn):
-    """Turn an EscError into one red line on stderr and exit code 2, no traceback; and an
-    interrupt (SIGINT, or SIGTERM from a job scheduler) into one line saying how to go on,
-    exit 130 or 143, the partial directory kept for resuming."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except EscError as err:
-            abandon_open_writers()  # a stage stopped by bad input leaves nothing behind
-            # escaped: a message may name brackets, e.g. pip install -e '.[minari]'
-            console.print(f"[red]error:[/red] {escape(str(err))}", highlight=False,
-                          soft_wrap=True)
-            raise typer.Exit(2) from None
-        except KeyboardInterrupt as err:
-            hint = RESUME_HINTS.get(fn.__name__, "the same command goes on where it stopped")
-            console.print(f"[yellow]interrupted ({stopping.signal_name(err)}):[/yellow] every "
-                          f"worker was stopped and nothing was written as complete; {hint}",
-                          highlight=False, soft_wrap=True)
-            raise typer.Exit(stopping.exit_code(err)) from None
-
-    return wrapper
-
-
-def verifies(*names: str):
-    """``--verify-inputs``: before the command runs, re-hash the artifacts its parameters
-    ``names`` point at (a path, a list of paths, or None) and their lineage."""
-
-    def decorate(fn):
-        @functools.wraps(fn)
-        def wrapper(*args, **kwargs):
-            if kwargs.get("verify_inputs_"):
-                paths = []
-                for name in names:
-                    value = kwargs.get(name)
-                    paths += value if isinstance(value, list) else [value] if value else []
-                verify_inputs(paths)
-            return fn(*args, **kwargs)
-
-        return wrapper
-
-    return decorate
-
-
-export_app = typer.Typer(help="Write esc artifacts in other tools' formats.",
-                         no_args_is_help=True)
-import_app = typer.Typer(help="Turn other tools' datasets into esc artifacts.",
-                         no_args_is_help=True)
-study_app = typer.Typer(help="A comparison (tasks × arms × seeds) declared in one TOML file: "
-                        "run what is missing, see its state, report it.",
-                        no_args_is_help=True)
 app.add_typer(export_app, name="export")
 app.add_typer(import_app, name="import")
 app.add_typer(study_app, name="study")
-StudyFile = Annotated[Path, typer.Argument(help="A study file (TOML; see the README, "
-                                           "\"Studies\").", show_default=False)]
-Only = Annotated[list[str] | None, typer.Option(
-    help="Only this run, TASK/ARM (repeatable; shell patterns: goal/*).", show_default=False)]
 
 
 @app.command()
@@ -516,58 +436,6 @@ def eval_(
                       soft_wrap=True)
 
 
-@export_app.command("minari")
-@user_errors
-def export_minari(
-    dataset: Annotated[Path, typer.Argument(help="A dataset artifact (esc collect or import).")],
-    dataset_id: Annotated[str, typer.Option(
-        help="The Minari id to write, namespace/name-vN, e.g. esc/minigrid-random-v0.")],
-    minari_path: MinariPath = None,
-    force: Annotated[bool, typer.Option(
-        help="Replace a Minari dataset that already has this id.")] = False,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
-) -> None:
-    """Write a dataset as a Minari dataset: one episode per esc episode, rewards 0."""
-    from esc_cli import minari_io
-
-    result = minari_io.export_minari(dataset, dataset_id, minari_path=minari_path, force=force,
-                                     quiet=as_json)
-    if as_json:
-        sys.stdout.write(json.dumps(result.as_json(), indent=2) + "\n")
-        return
-    console.print(pairs_table(f"minari {result.dataset_id}", {
-        "path": str(result.path), "episodes": result.episodes, "steps": result.steps,
-        "bytes": f"{result.bytes:,}", "esc dataset": result.esc_dataset_id[:12],
-        "load with": f"minari.load_dataset({result.dataset_id!r})"}))
-
-
-@import_app.command("minari")
-@user_errors
-def import_minari(
-    dataset_id: Annotated[str, typer.Argument(help="A Minari id present locally, e.g. "
-                                              "esc/minigrid-random-v0.")],
-    minari_path: MinariPath = None,
-    domain_labels: Annotated[str, typer.Option(
-        help="auto (an esc export's own domains, else one), esc (those, or refuse), one "
-             "(every sample in domain 0), or episode (each episode its own domain; needs "
-             "equal episode lengths).")]
-    = "auto",
-    drop_done: Annotated[bool, typer.Option(
-        help="Leave out the episodes that take MiniGrid's done (action 6) instead of "
-             "refusing the dataset.")] = False,
-    out: Out = None,
-    force: Force = False,
-    as_json: Json = False,
-) -> None:
-    """Turn a local Minari dataset of MiniGrid views into a dataset artifact."""
-    from esc_cli import minari_io
-
-    artifact, skipped = minari_io.import_minari(
-        dataset_id, out=out, minari_path=minari_path, domain_labels=domain_labels,
-        drop_done=drop_done, force=force, quiet=as_json)
-    report(artifact, as_json, skipped)
-
-
 @app.command()
 @user_errors
 def pipeline(
@@ -592,82 +460,6 @@ def pipeline(
     stage.pipeline(scale, task=task, out=out, workers=workers or os.cpu_count() or 1,
                    device=device, tensorboard=tensorboard, backend=backend,
                    ray_address=ray_address)
-
-
-@study_app.command("run")
-@user_errors
-def study_run(
-    file: StudyFile,
-    backend: Backend = "local",
-    ray_address: RayAddress = None,
-    workers: Annotated[int, typer.Option(help="Runs trained at once on this machine (0: all "
-                                         "cores); with --backend ray, a local Ray's CPUs.")]
-    = 0,
-    only: Only = None,
-    dry_run: Annotated[bool, typer.Option(
-        "--dry-run", help="Print the grid, each run's state and the time left; run nothing.")]
-    = False,
-    seeds_per_task: Annotated[int, typer.Option(
-        help="--backend ray: seeds trained side by side in one Ray task.")] = 16,
-    tensorboard: Tensorboard = True,
-) -> None:
-    """Run every run of the study that is not complete (resuming interrupted ones), keep each
-    as it finishes, then print the grid."""
-    from esc_cli import study as stage
-    from esc_cli.studyfile import load_study
-
-    study = load_study(file)
-    rows = stage.run(study, backend=backend, address=ray_address,
-                     workers=workers or os.cpu_count() or 1, only=only, dry_run=dry_run,
-                     seeds_per_task=seeds_per_task, tensorboard=tensorboard)
-    if not dry_run:
-        stage.print_grid(study, rows)
-
-
-@study_app.command("status")
-@user_errors
-def study_status(
-    file: StudyFile,
-    only: Only = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print {\"runs\": [{task, arm, id, "
-                                          "state, path}, ...]} on stdout.")] = False,
-) -> None:
-    """The study's grid: each run's id and state (complete, partial, missing); runs nothing."""
-    from esc_cli import study as stage
-    from esc_cli.studyfile import load_study
-
-    study = load_study(file)
-    rows = stage.status(study, only)
-    if as_json:
-        sys.stdout.write(json.dumps({"runs": [r.as_json() for r in rows]}, indent=2) + "\n")
-    else:
-        stage.print_grid(study, rows)
-
-
-@study_app.command("report")
-@user_errors
-def study_report(
-    file: StudyFile,
-    out: Annotated[Path | None, typer.Option(
-        help="Where the reports go: DIR/<task>/ and DIR/study.{md,json,png} (default: the "
-             "study's dir).")] = None,
-    eval_epsilon: Annotated[float | None, typer.Option(
-        help="Read each run's curve scored at this epsilon (as esc eval --eval-epsilon).",
-        show_default=False)] = None,
-    min_seeds: Annotated[int, typer.Option(
-        help="Seeds per arm below which no verdict is given (as esc eval).")] = 10,
-) -> None:
-    """esc eval's report per task over the complete runs, and study.md / study.json /
-    study.png across the tasks."""
-    from esc_cli.report import EvalConfig
-    from esc_cli.studyfile import load_study
-    from esc_cli.studyreport import report as run_report
-
-    study = load_study(file)
-    run_report(study, out, EvalConfig(eval_epsilon=eval_epsilon, min_seeds=min_seeds))
-    target = out if out is not None else study.dir
-    console.print((target / "study.md").read_text(), markup=False, highlight=False,
-                  soft_wrap=True)
 
 
 def main() -> None:

@@ -34,7 +34,8 @@ from esc_cli.collect import CollectConfig, collect
 from esc_cli.console import console
 from esc_cli.embodied_set import BuildSetConfig, build_set
 from esc_cli.raybackend import check_backend, import_ray
-from esc_cli.report import EvalConfig, evaluate, read_summary, summary_markdown
+from esc_cli.report import EvalConfig, evaluate, read_summary
+from esc_cli.reportmd import summary_markdown
 from esc_cli.scheduler import Job, run_local, run_ray
 from esc_cli.sf import SFConfig, train_sf
 from esc_cli.studyfile import TASK_OPTIONS, check_study, load_study, read_study

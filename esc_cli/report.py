@@ -29,33 +29,25 @@ import numpy as np
 
 from esc_cli import stats
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
-from esc_cli.claims import claims_markdown, paper_claims
-from esc_cli.hyper import VARIANT_FIELDS, EmbodiedHyper
+from esc_cli.claims import paper_claims
+from esc_cli.reportmd import summary_markdown
+from esc_cli.reportplots import plot_curves, plot_profiles
+from esc_cli.runlabels import (
+    CONFIDENCE,
+    METHOD,
+    RANDOM,
+    is_ours,
+    method_sort_key,
+    run_label,
+    shared_options,
+    task_description,
+    task_name,
+)
+from esc_cli.verdicts import compare, comparisons, on_the_floor
 
-METHOD = "dqn-embodied"  # the method the sentences compare against each baseline
-METHOD_ORDER = ["dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text", "random"]  # table order
-RANDOM = "random"  # the uniform policy: each method is judged against it (vs_random)
-BASELINE = "dqn"  # a task is "on the floor" when this method is not ahead of random
-CONFIDENCE = stats.CONFIDENCE  # two-sided bootstrap intervals
 RUN_COLUMNS = ("seed", "step", "success_rate", "mean_return")
 CURVE_COLUMNS = ("method", "step", "mean", "ci_low", "ci_high", "seeds")
 FILES = ("curves.png", "profiles.png", "curves.csv", "summary.json", "summary.md")
-# Hyperparameters of our ablations, with their defaults (Algorithm 2): a run that sets one
-# away from its default is labelled apart from the method itself.
-ABLATIONS = {name: getattr(EmbodiedHyper(), name) for name in ("v_input", "q_target_mix")}
-# The protocol's DQN options (esc_cli.protocol), with their defaults: a run that sets one away
-# from its default is labelled with it too, unless every run of the report sets it alike (the
-# report's shared protocol, written once in its summary instead of in every label).
-PROTOCOL_OPTIONS = {name: getattr(EmbodiedHyper(), name) for name in (
-    "n_step", "double", "loss", "max_grad_norm", "obs_encoding", "learning_starts")}
-# The variants of ours (issue 23), labelled like the ablations and marked "ours" in reports.
-VARIANTS = {name: getattr(EmbodiedHyper(), name) for name in VARIANT_FIELDS}
-OURS = (*ABLATIONS, *VARIANTS)
-# Run config keys that define the task: runs must agree on every one of them that is present
-# (the task's name, or its resolved spec as a dict, and the task's size options).
-TASK_KEYS = ("task", "task_params", "size", "room_size", "boxes", "max_steps",
-             "max_episode_steps")
-
 
 @dataclass(frozen=True)
 class EvalConfig:
@@ -147,63 +139,6 @@ def _pooling_key(run: Artifact) -> str:
     config = {k: v for k, v in run.config.items() if "seed" not in k}
     inputs = {k: ref.get("id") for k, ref in run.inputs.items()}
     return json.dumps({"config": config, "inputs": inputs}, sort_keys=True, default=str)
-
-
-def task_name(config: dict) -> str:
-    task = config["task"]
-    return task if isinstance(task, str) else str(task.get("name", task))
-
-
-def task_description(config: dict) -> str:
-    """The task's name and its size options as given in the run config, for messages."""
-    options = [f"{k}={config[k]}" for k in TASK_KEYS[1:] if k in config]
-    task = config["task"]
-    if isinstance(task, dict):
-        options = [f"{k}={v}" for k, v in sorted(task.items()) if k != "name"] + options
-    return " ".join([task_name(config), *options])
-
-
-def label_options(config: dict) -> list[str]:
-    """``name=value`` for each ablation and protocol option the run sets away from its
-    default, in a fixed order."""
-    hyper = config.get("hyper") or {}
-    options = ABLATIONS | VARIANTS | PROTOCOL_OPTIONS
-    return [f"{k}={_text(hyper[k])}" for k, default in options.items()
-            if k in hyper and hyper[k] != default]
-
-
-def is_ours(label: str) -> bool:
-    """A label of one of our ablations or variants (never the paper's method)."""
-    return any(f"{name}=" in label for name in OURS)
-
-
-def _text(value) -> str:
-    return str(value).lower() if isinstance(value, bool) else f"{value:g}" if isinstance(
-        value, float) else str(value)
-
-
-def run_label(config: dict, shared: frozenset = frozenset()) -> str:
-    """The run's group: its method, plus ``[name=value]`` for each option it sets away from
-    its default but ``shared`` (those every run of the report sets alike), for example
-    ``dqn-embodied[v_input=psi]``."""
-    changed = [o for o in label_options(config) if o not in shared]
-    return config["method"] + (f"[{','.join(changed)}]" if changed else "")
-
-
-def shared_options(runs: list[Artifact]) -> frozenset:
-    """The protocol options every learning run sets alike (random has none to set)."""
-    learners = [set(label_options(r.config)) for r in runs if r.config["method"] != RANDOM]
-    if not learners:
-        return frozenset()
-    common = set.intersection(*learners)
-    return frozenset(o for o in common if o.split("=", 1)[0] in PROTOCOL_OPTIONS)
-
-
-def method_sort_key(label: str) -> tuple[int, str]:
-    """Table order: METHOD_ORDER, each method's ablation variants right after it."""
-    method = label.split("[", 1)[0]
-    rank = METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER)
-    return rank, label
 
 
 def load_runs(paths: list[Path], eps: float | None = None
@@ -364,21 +299,6 @@ def improvement(methods: dict[str, MethodCurves], config: EvalConfig) -> dict[st
             for b, c in methods.items() if b != METHOD}
 
 
-def compare(method: dict, baseline: dict, improvement: dict, min_seeds: int) -> str:
-    """The verdict of dqn-embodied against a baseline.
-
-    'ahead' needs both the probability-of-improvement interval above 0.5 and the
-    final-success intervals apart (ours above); 'behind' the mirror image; otherwise 'not
-    distinguishable' (touching intervals overlap). Below ``min_seeds`` seeds on either
-    side: 'too few seeds'.
-    """
-    if min(method["seeds"], baseline["seeds"]) < min_seeds:
-        return "too few seeds"
-    if improvement["ci_low"] > 0.5 and method["ci_low"] > baseline["ci_high"]:
-        return "ahead"
-    if improvement["ci_high"] < 0.5 and method["ci_high"] < baseline["ci_low"]:
-        return "behind"
-    return "not distinguishable"
 
 
 def against_random(methods: dict[str, MethodCurves], summaries: dict, config: EvalConfig
@@ -398,146 +318,12 @@ def against_random(methods: dict[str, MethodCurves], summaries: dict, config: Ev
         summaries[name]["vs_random_prob_improvement"] = p
 
 
-def on_the_floor(summaries: dict) -> bool | None:
-    """Whether the task is on the floor: dqn not ahead of random (None: either is absent)."""
-    if BASELINE not in summaries or RANDOM not in summaries:
-        return None
-    return summaries[BASELINE].get("vs_random") != "ahead"
 
 
-def comparisons(summary: dict) -> dict[str, str]:
-    """Baseline -> verdict of dqn-embodied against it (empty without dqn-embodied)."""
-    methods = summary["methods"]
-    if METHOD not in methods:
-        return {}
-    pi = methods[METHOD]["prob_improvement"]
-    return {b: compare(methods[METHOD], s, pi[b], summary["min_seeds"])
-            for b, s in methods.items() if b != METHOD}
 
 
-# -- markdown ------------------------------------------------------------------------------
-def _interval(low: float, high: float) -> str:
-    return f"[{low:.3f}, {high:.3f}]"
 
 
-def markdown_table(summary: dict) -> str:
-    """The summary as a markdown table, one row per method."""
-    pct = round(100 * summary.get("confidence", CONFIDENCE))
-    threshold = summary.get("threshold")
-    rows = [
-        f"| method | seeds | final success | {pct}% CI | IQM | IQM {pct}% CI | AUC "
-        f"| AUC {pct}% CI | steps to {threshold} |",
-        "|---|---:|---:|---|---:|---|---:|---|---:|",
-    ]
-    for method, s in summary["methods"].items():
-        reached = "never" if s["steps_to_threshold"] is None else f"{s['steps_to_threshold']:,}"
-        name = f"{method} (ours)" if is_ours(method) else method
-        rows.append(
-            f"| {name} | {s['seeds']} | {s['final_success']:.3f} "
-            f"| {_interval(s['ci_low'], s['ci_high'])} | {s['iqm']:.3f} "
-            f"| {_interval(s['iqm_ci_low'], s['iqm_ci_high'])} | {s['auc']:.3f} "
-            f"| {_interval(s['auc_ci_low'], s['auc_ci_high'])} | {reached} |"
-        )
-    return "\n".join(rows)
-
-
-def comparison_sentences(summary: dict) -> list[str]:
-    """One sentence per baseline: is dqn-embodied ahead, behind, or not distinguishable."""
-    methods = summary["methods"]
-    if METHOD not in methods:
-        return [f"{METHOD} is not among the runs ({', '.join(methods)}), so it is compared "
-                "with no baseline."]
-    if len(methods) == 1:
-        return [f"{METHOD} is the only method among the runs, so it is compared with no baseline."]
-    ours = methods[METHOD]
-    sentences = []
-    for baseline, verdict in comparisons(summary).items():
-        theirs, pi = methods[baseline], ours["prob_improvement"][baseline]
-        numbers = (f"final success {ours['final_success']:.3f} "
-                   f"{_interval(ours['ci_low'], ours['ci_high'])} against "
-                   f"{theirs['final_success']:.3f} "
-                   f"{_interval(theirs['ci_low'], theirs['ci_high'])}, P({METHOD} > "
-                   f"{baseline}) = {pi['value']:.2f} {_interval(pi['ci_low'], pi['ci_high'])}")
-        seeds = min(ours["seeds"], theirs["seeds"])
-        text = {
-            "ahead": f"{METHOD} is ahead of {baseline}: {numbers}.",
-            "behind": f"{METHOD} is behind {baseline}: {numbers}.",
-            "not distinguishable": f"{METHOD} is not distinguishable from {baseline}: "
-                                   f"{numbers}.",
-            "too few seeds": f"{METHOD} against {baseline}: too few seeds for a verdict "
-                             f"({seeds}); {numbers}.",
-        }[verdict]
-        sentences.append(text)
-    return sentences
-
-
-def random_sentences(summary: dict) -> list[str]:
-    """The floor: each method against the uniform random policy, by the same rule."""
-    methods = summary["methods"]
-    judged = {m: s for m, s in methods.items() if "vs_random" in s}
-    if not judged:
-        return []
-    r = methods[RANDOM]
-    lines = ["", f"Against the uniform random policy (random: final success "
-             f"{r['final_success']:.3f} {_interval(r['ci_low'], r['ci_high'])}), by the same "
-             "rule:", ""]
-    for m, s in judged.items():
-        p = s["vs_random_prob_improvement"]
-        lines.append(f"- {m}: {s['vs_random']} (final success {s['final_success']:.3f}, "
-                     f"P({m} > random) = {p['value']:.2f} "
-                     f"{_interval(p['ci_low'], p['ci_high'])})")
-    if summary.get("on_the_floor"):
-        lines += ["", f"On the floor: {BASELINE} is not ahead of random here, so no claim "
-                  "about this task can be judged (the claims below are marked)."]
-    return lines
-
-
-def summary_markdown(summary: dict) -> str:
-    """summary.md: a title, the table, the verdict rule, and the comparison sentences."""
-    pct = round(100 * summary.get("confidence", CONFIDENCE))
-    noise = [f"{m} {s['binomial_se_final']:.3f} ({s['eval_episodes']} episodes)"
-             for m, s in summary["methods"].items() if s.get("binomial_se_final") is not None]
-    lines = [
-        f"# {summary['task']}",
-        "",
-        markdown_table(summary),
-        "",
-        f"Final success is the mean over seeds at the last evaluation, IQM its interquartile "
-        f"mean (25 % trimmed each side), AUC the mean success over all evaluations. Intervals "
-        f"are {pct}% bootstrap intervals over seeds (scipy.stats.bootstrap, BCa where defined, "
-        f"else percentile; {summary.get('bootstrap_samples')} resamples).",
-        "",
-        f"Verdict rule: with at least {summary['min_seeds']} seeds per method, {METHOD} is "
-        f"*ahead* of a baseline when the {pct}% interval of P({METHOD} > baseline) (the "
-        "Mann-Whitney U over n·m on final success) lies above 0.5 and the final-success "
-        "intervals do not overlap; *behind* in the mirror case; otherwise *not "
-        "distinguishable*. Fewer seeds: no verdict.",
-        "",
-    ]
-    eps = summary.get("eval_epsilon", 0.0)
-    lines += [(f"Success is scored by an epsilon-greedy policy, epsilon = {eps:g} "
-               "(--eval-epsilon), not greedily." if eps else
-               "Success is scored by the greedy policy (epsilon = 0)."), ""]
-    if summary.get("shared_options"):
-        lines += ["Every learning run shares these options (left out of the labels): "
-                  + ", ".join(summary["shared_options"]) + ".", ""]
-    if noise:
-        lines += ["Mean binomial standard error of one seed's final success rate (the noise "
-                  "inside each curve point): " + ", ".join(noise) + ".", ""]
-    final_steps = {s["final_step"] for s in summary["methods"].values()}
-    if len(final_steps) > 1:
-        ends = ", ".join(f"{m} {s['final_step']:,}" for m, s in summary["methods"].items())
-        lines += [f"Note: the methods end at different steps ({ends}).", ""]
-    lines += [f"- {sentence}" for sentence in comparison_sentences(summary)]
-    lines += random_sentences(summary)
-    claims = claims_markdown(summary.get("claims", {}))
-    if claims:
-        lines += ["", "The paper's claims about its comparison, each by the same rule "
-                  "(esc_cli/claims.py):", "", *claims]
-    return "\n".join(lines) + "\n"
-
-
-# -- files ---------------------------------------------------------------------------------
 def write_curves_csv(path: Path, methods: dict[str, MethodCurves]) -> int:
     with path.open("w", newline="") as file:
         writer = csv.writer(file)
@@ -550,83 +336,6 @@ def write_curves_csv(path: Path, methods: dict[str, MethodCurves]) -> int:
                 writer.writerow([method, int(step), *numbers, len(curves.seeds)])
                 rows += 1
     return rows
-
-
-def colour_of(methods: dict) -> dict[str, tuple]:
-    """Each label's line colour: the five methods keep theirs in every plot; ablation
-    variants and other methods take the next unused colours in table order."""
-    from matplotlib import colormaps
-
-    palette = colormaps["tab10"].colors
-    colours, spare = {}, iter(palette[len(METHOD_ORDER):] * 4)
-    for label in methods:
-        colours[label] = (palette[METHOD_ORDER.index(label)] if label in METHOD_ORDER
-                          else next(spare))
-    return colours
-
-
-def plot_curves(path: Path, task: str, methods: dict[str, MethodCurves], threshold: float) -> None:
-    """curves.png: mean success against steps per method, its bootstrap interval as a band."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import EngFormatter
-
-    fig, ax = plt.subplots(figsize=(8, 5.5), dpi=120, layout="constrained")
-    colours = colour_of(methods)
-    for method, curves in methods.items():
-        colour = colours[method]
-        st = curves.stats
-        marker = "o" if len(curves.steps) <= 30 else None  # dots only where they can be told apart
-        (line,) = ax.plot(curves.steps, st["mean"], marker=marker, markersize=3,
-                          linewidth=2.2 if method == METHOD else 1.5, color=colour,
-                          label=f"{method} ({len(curves.seeds)} seeds)")
-        ax.fill_between(curves.steps, st["ci_low"], st["ci_high"], color=line.get_color(),
-                        alpha=0.2, linewidth=0)
-    ax.axhline(threshold, color="grey", linestyle="--", linewidth=1,
-               label=f"threshold {threshold:g}")
-    seeds = sorted({len(c.seeds) for c in methods.values()})
-    seeds_text = (f"{seeds[0]} seeds" if len(seeds) == 1 else
-                  f"{seeds[0]}–{seeds[-1]} seeds per method")
-    pct = round(100 * CONFIDENCE)
-    ax.set_title(f"{task}: success rate, mean over {seeds_text} with {pct}% bootstrap interval")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(-0.02, 1.02)
-    ax.xaxis.set_major_formatter(EngFormatter(sep=""))
-    ax.grid(alpha=0.3)
-    # below the axes, so it never hides a curve
-    fig.legend(loc="outside lower center", ncol=3, fontsize=9, frameon=False)
-    fig.savefig(path, metadata={"Software": None})
-    plt.close(fig)
-
-
-def plot_profiles(path: Path, task: str, methods: dict[str, MethodCurves]) -> None:
-    """profiles.png: the performance profile of final success, the fraction of seeds whose
-    final success is >= tau for tau in [0, 1], one line per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    taus = np.linspace(0.0, 1.0, 201)
-    fig, ax = plt.subplots(figsize=(7, 5), dpi=120, layout="constrained")
-    colours = colour_of(methods)
-    for method, curves in methods.items():
-        colour = colours[method]
-        ax.step(taus, stats.performance_profile(curves.success[:, -1], taus), where="post",
-                linewidth=2.2 if method == METHOD else 1.5, color=colour,
-                label=f"{method} ({len(curves.seeds)} seeds)")
-    ax.set_title(f"{task}: performance profile of final success")
-    ax.set_xlabel("final success rate τ")
-    ax.set_ylabel("fraction of seeds with final success ≥ τ")
-    ax.set_xlim(0, 1)
-    ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=9, frameon=False)
-    fig.savefig(path, metadata={"Software": None})
-    plt.close(fig)
 
 
 def read_summary(report: Artifact) -> dict:

@@ -61,7 +61,7 @@ from esc_cli.artifacts import Artifact, EscError, artifact_id, open_artifact
 from esc_cli.finetune import NEEDS_SET, RANDOM, FinetuneConfig, run_config
 from esc_cli.hyper import make_hyper
 from esc_cli.protocol import expand
-from esc_cli.report import run_label
+from esc_cli.runlabels import run_label
 from esc_cli.tasks import resolve_task
 
 WORK_ROOT = Path("artifacts") / "studies"  # full runs (with weights), while they run

@@ -23,21 +23,12 @@ import numpy as np
 from esc_cli import stats
 from esc_cli.artifacts import EscError
 from esc_cli.claims import claims_markdown
-from esc_cli.report import (
-    BASELINE,
-    CONFIDENCE,
-    RANDOM,
-    EvalConfig,
-    colour_of,
-    compare,
-    evaluate,
-    load_runs,
-    method_rng,
-    method_sort_key,
-    read_summary,
-)
+from esc_cli.report import EvalConfig, evaluate, load_runs, method_rng, read_summary
+from esc_cli.reportplots import colour_of
+from esc_cli.runlabels import BASELINE, CONFIDENCE, RANDOM, method_sort_key
 from esc_cli.study import status
 from esc_cli.studyfile import Study
+from esc_cli.verdicts import compare
 
 NUMBERS = ("final_success", "ci_low", "ci_high", "iqm", "iqm_ci_low", "iqm_ci_high", "auc",
            "auc_ci_low", "auc_ci_high")
