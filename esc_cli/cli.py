@@ -39,7 +39,8 @@ from esc_cli.climinari import export_app, import_app
 from esc_cli.clistudy import study_app
 from esc_cli.console import console, report, summary_table, verify_table
 from esc_cli.protocol import expand, parse_epsilons
-from esc_cli.raybackend import check_backend, finetune_runs
+from esc_cli.raybackend import finetune_runs
+from esc_cli.raysession import check_backend
 
 app = typer.Typer(
     help="esc: pre-train an embodied set on MiniGrid and reuse it to learn new tasks.",

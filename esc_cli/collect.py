@@ -26,7 +26,8 @@ from esc_cli import stopping
 from esc_cli.artifacts import Artifact, ArtifactWriter, EscError, dir_bytes
 from esc_cli.console import progress
 from esc_cli.domains import make_domains
-from esc_cli.raybackend import check_backend, collect_domains, import_ray
+from esc_cli.raycollect import collect_domains
+from esc_cli.raysession import check_backend, import_ray
 from esc_cli.rollout import ARRAYS, BLOCK, CollectConfig, domain_samples  # noqa: F401
 
 CHUNK = 16384  # rows per zarr chunk

@@ -33,7 +33,7 @@ from esc_cli.artifacts import Artifact, EscError
 from esc_cli.collect import CollectConfig, collect
 from esc_cli.console import console
 from esc_cli.embodied_set import BuildSetConfig, build_set
-from esc_cli.raybackend import check_backend, import_ray
+from esc_cli.raysession import check_backend, import_ray
 from esc_cli.report import EvalConfig, evaluate, read_summary
 from esc_cli.reportmd import summary_markdown
 from esc_cli.scheduler import Job, run_local, run_ray

@@ -23,13 +23,11 @@ partial directories; the same command with ``--resume`` goes on.
 from __future__ import annotations
 
 import json
-import logging
 import os
 import shutil
 import socket
 import time
 import uuid
-from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -37,178 +35,18 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from esc_cli import stopping
-from esc_cli.artifacts import Artifact, EscError, open_artifact
+from esc_cli.artifacts import Artifact, open_artifact
 from esc_cli.console import progress
-from esc_cli.rollout import ARRAYS, domain_samples
+from esc_cli.raysession import (
+    MAX_RETRIES,
+    check_backend,
+    need,
+    ray_session,
+    wait_all,
+)
 
-BACKENDS = ("local", "ray")
 GROUPS_DIR = "groups"
 ATTEMPTS_FILE = "attempts.jsonl"
-MAX_RETRIES = 3  # Ray's retries of a task whose worker died
-
-
-def check_backend(backend: str, seeds_per_task: int | None = None) -> None:
-    if backend not in BACKENDS:
-        raise EscError(f"--backend {backend}: unknown; choose one of {', '.join(BACKENDS)}")
-    if seeds_per_task is not None and seeds_per_task < 1:
-        raise EscError(f"--seeds-per-task {seeds_per_task}: must be at least 1")
-
-
-def import_ray():
-    try:
-        import ray
-    except ImportError:
-        raise EscError("--backend ray needs Ray, an optional extra: pip install -e '.[ray]'"
-                       ) from None
-    return ray
-
-
-@contextmanager
-def ray_session(address: str | None = None, num_cpus: int | None = None):
-    """Ray for one command: joins ``address`` (``auto``, ``HOST:PORT``), or starts a local
-    instance; whatever this command started is stopped when it ends, however it ends."""
-    ray = import_ray()
-    started = False
-    if not ray.is_initialized() and address not in (None, "auto"):
-        _check_reachable(address)
-    if not ray.is_initialized():
-        env = {"HF_HUB_OFFLINE": "1"}  # workers load MiniLM from disk, never from the hub
-        try:
-            quiet = {"log_to_driver": False, "logging_level": logging.WARNING,
-                     "runtime_env": {"env_vars": env}}
-            if address is None:
-                # Ray starts workers at nice 15; here they are the command's compute, so they
-                # run at its priority, as --backend local's processes do
-                os.environ.setdefault("RAY_worker_niceness", "0")
-                ray.init(num_cpus=num_cpus, include_dashboard=False, **quiet)
-            else:
-                ray.init(address=address, **quiet)
-        except Exception as err:  # noqa: BLE001 - Ray raises many kinds for a bad address
-            ray.shutdown()
-            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise EscError(f"--ray-address {address}: cannot join a Ray cluster there ({first});"
-                           " start one with `ray start --head`, or leave --ray-address out "
-                           "for a local instance") from None
-        started = True
-        stopping.reinstall()  # SIGTERM must still stop this command's tasks, then Ray
-    try:
-        yield ray
-    finally:
-        if started:
-            ray.shutdown()
-
-
-def _check_reachable(address: str, timeout: float = 5.0) -> None:
-    """HOST:PORT must answer; Ray itself retries an unreachable address for minutes."""
-    host, sep, port = address.rpartition(":")
-    if not sep or not port.isdigit():
-        raise EscError(f"--ray-address {address}: expected auto or HOST:PORT, e.g. "
-                       "10.0.0.1:6379")
-    try:
-        socket.create_connection((host, int(port)), timeout=timeout).close()
-    except OSError as err:
-        raise EscError(f"--ray-address {address}: cannot join a Ray cluster there ({err}); "
-                       "start one with `ray start --head`, or leave --ray-address out for a "
-                       "local instance") from None
-
-
-def _wait_all(ray, refs: dict, on_ready, poll) -> None:
-    """Wait for every task in ``refs`` (ref -> key), calling ``on_ready(key, result)`` as each
-    ends and ``poll()`` between; on any failure or interrupt the rest are cancelled."""
-    try:
-        while refs:
-            ready, _ = ray.wait(list(refs), num_returns=1, timeout=0.5)
-            for ref in ready:
-                key = refs.pop(ref)
-                on_ready(key, _get(ray, ref))
-            poll()
-    except BaseException:
-        for ref in refs:
-            ray.cancel(ref, force=True)
-        raise
-
-
-def _get(ray, ref):
-    """``ray.get``, with an EscError raised in a worker given back as itself (one line)."""
-    try:
-        return ray.get(ref)
-    except ray.exceptions.RayTaskError as err:
-        cause = getattr(err, "cause", None)
-        if isinstance(cause, EscError):
-            raise EscError(str(cause)) from None
-        raise
-
-
-def _need(path: Path) -> None:
-    """In a worker: the path the driver named must be visible here too."""
-    if not Path(path).exists():
-        raise EscError(f"{path}: not visible on worker {socket.gethostname()}; --out and the "
-                       "inputs must lie on a filesystem every Ray node sees")
-
-
-# -- collect ---------------------------------------------------------------------------------
-class StoreWriter:
-    """The one actor that writes blocks into the dataset's zarr store."""
-
-    def __init__(self, store_path: str, samples_per_domain: int):
-        import zarr
-
-
-        group = zarr.open_group(store_path, mode="r+")
-        self.arrays = {name: group[name] for name in ARRAYS}
-        self.samples_per_domain = samples_per_domain
-        self.written = 0
-
-    def write(self, domain: int, start: int, block: dict) -> None:
-        rows = slice(domain * self.samples_per_domain + start,
-                     domain * self.samples_per_domain + start + len(block["action"]))
-        for name, values in block.items():
-            self.arrays[name][rows] = values
-        self.written += len(block["action"])
-
-    def samples_written(self) -> int:
-        return self.written
-
-
-def _collect_domain(spec: dict, config, writer, store_path: str) -> int:
-    """A Ray task: one domain's samples, sent block by block to the writer (two in flight)."""
-    import ray
-
-
-    _need(Path(store_path))
-    in_flight = []
-    for start, block in domain_samples(spec, config):
-        in_flight.append(writer.write.remote(spec["domain"], start, block))
-        if len(in_flight) > 2:
-            ray.get(in_flight.pop(0))
-    ray.get(in_flight)
-    return spec["domain"]
-
-
-def collect_domains(specs: list[dict], config, todo: list[int], store_path: Path, on_done,
-                    advance, address: str | None = None, workers: int | None = None) -> None:
-    """Run ``todo``'s domains as Ray tasks; ``on_done(d)`` as each is written, ``advance(n)``
-    with the samples written since last time."""
-    with ray_session(address, num_cpus=workers) as ray:
-        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
-
-        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(),
-                                              soft=False)
-        writer = ray.remote(num_cpus=0)(StoreWriter).options(scheduling_strategy=here).remote(
-            str(store_path.resolve()), config.samples_per_domain)
-        task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(_collect_domain)
-        refs = {task.remote(specs[d], config, writer, str(store_path.resolve())): d
-                for d in todo}
-        seen = [0]
-
-        def poll() -> None:
-            written = ray.get(writer.samples_written.remote())
-            advance(written - seen[0])
-            seen[0] = written
-
-        _wait_all(ray, refs, lambda d, _: on_done(d), poll)
-        poll()
 
 
 # -- finetune --------------------------------------------------------------------------------
@@ -241,8 +79,8 @@ def _train_group(config, set_path: str | None, out: str, key: str, board,
     from esc_cli.finetune import finetune
 
     if set_path is not None:
-        _need(Path(set_path))
-    _need(Path(out).parent)
+        need(Path(set_path))
+    need(Path(out).parent)
     with open(Path(out).parent / f"{Path(out).name}.{ATTEMPTS_FILE}", "a") as file:
         file.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
                                "time": time.time(), "session": session}) + "\n")
@@ -376,7 +214,7 @@ def finetune_runs(jobs: list[tuple], seeds_per_task: int = 16, resume: bool = Fa
         def on_ready(item, _out) -> None:
             done[item[0]] += 1
 
-        _wait_all(ray, refs, on_ready, poll)
+        wait_all(ray, refs, on_ready, poll)
         seconds = time.perf_counter() - start
         for index, config, _set_path, writer in prepared:
             results[index] = (merge_groups(writer, config, groups[index], seconds,

@@ -29,7 +29,7 @@ from esc_cli.artifacts import MANIFEST, PARTIAL_MARK, Artifact, EscError, open_a
 from esc_cli.console import console
 from esc_cli.finetune import prepare_run
 from esc_cli.keep import keep_curves
-from esc_cli.raybackend import check_backend, import_ray
+from esc_cli.raysession import check_backend, import_ray
 from esc_cli.scheduler import Job, run_local, run_ray
 from esc_cli.studyfile import Cell, Study
 

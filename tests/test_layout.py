@@ -75,3 +75,39 @@ def test_each_stage_imports_on_its_own(name):
     result = subprocess.run([sys.executable, "-c", f"import {name}"], capture_output=True,
                             text=True)
     assert result.returncode == 0, result.stderr[-2000:]
+
+
+# The layers of docs/architecture.md, lowest first; interop sits beside downstream (it may
+# import base and pre-training).
+RANKS = {"base": 0, "pre-training": 1, "downstream": 2, "interop": 2, "analysis": 3,
+         "runners": 4, "CLI": 5}
+ARCHITECTURE = PACKAGE.parent / "docs" / "architecture.md"
+
+
+def layers() -> dict[str, str]:
+    """module -> its layer, read from docs/architecture.md's table (the backticked module
+    names of each row, leaving out what stands in parentheses)."""
+    import re
+
+    known = {name.split(".", 1)[1] for name in modules() if "." in name}
+    found = {}
+    for line in ARCHITECTURE.read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) != 3 or cells[0] not in RANKS:
+            continue
+        for name in re.findall(r"`([\w]+)`", re.sub(r"\([^)]*\)", "", cells[1])):
+            if name in known:
+                found[f"esc_cli.{name}"] = cells[0]
+    return found
+
+
+def test_every_module_has_a_layer_and_imports_point_down():
+    placed = layers()
+    missing = sorted(set(modules()) - set(placed) - {"esc_cli"})
+    assert not missing, f"not in docs/architecture.md's layer table: {missing}"
+    known = set(modules())
+    upward = [f"{name} ({placed[name]}) imports {other} ({placed[other]})"
+              for name, path in modules().items() if name in placed
+              for other in sorted(imports_of(path, known))
+              if other in placed and RANKS[placed[other]] > RANKS[placed[name]]]
+    assert not upward, "imports pointing up the pipeline:\n" + "\n".join(upward)

@@ -18,7 +18,7 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from esc_cli import finetune as ft
-from esc_cli import raybackend
+from esc_cli import raybackend, raysession
 from esc_cli.cli import app
 from esc_cli.collect import CollectConfig, collect
 from esc_cli.networks import torch_threads
@@ -165,5 +165,5 @@ def test_a_killed_worker_is_retried_from_its_checkpoint(tmp_path, local_ray, loc
 def test_a_worker_that_cannot_see_a_path_names_it(tmp_path):
     """What a group or domain task checks first: --out and the inputs on a shared filesystem."""
     missing = tmp_path / "not-shared" / "set"
-    with pytest.raises(raybackend.EscError, match="not-shared/set: not visible on worker"):
-        raybackend._need(missing)
+    with pytest.raises(raysession.EscError, match="not-shared/set: not visible on worker"):
+        raysession.need(missing)
