@@ -25,19 +25,26 @@ import numpy as np
 import torch
 from threadpoolctl import threadpool_limits
 
-from esc_cli.artifacts import open_artifact
-from esc_cli.data import open_dataset
-from esc_cli.embodied_set import FIT_CAP, distinct, distinct_psi, fit_ranges, kmeans, stream
-from esc_cli.projection import Projection
+from esc_cli.base.artifacts import open_artifact
+from esc_cli.base.data import open_dataset
+from esc_cli.pretrain.embodied_set import (
+    FIT_CAP,
+    distinct,
+    distinct_psi,
+    fit_ranges,
+    kmeans,
+    stream,
+)
+from esc_cli.pretrain.projection import Projection
 
 
 def psi_network(args):
     if args.synthetic:
-        from esc_cli.networks import SFNet
+        from esc_cli.pretrain.networks import SFNet
 
         torch.manual_seed(0)
         return SFNet(latent_dim=args.latent_dim).eval()
-    from esc_cli.sf import load_sf
+    from esc_cli.pretrain.sf import load_sf
 
     return load_sf(args.sf)
 

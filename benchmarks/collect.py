@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from esc_cli.collect import CollectConfig, collect
-from esc_cli.domains import DomainEnv, make_domains
+from esc_cli.pretrain.collect import CollectConfig, collect
+from esc_cli.pretrain.domains import DomainEnv, make_domains
 
 
 def raw_loop(domains: int, steps_per_domain: int, episode_length: int) -> float:
@@ -42,7 +42,7 @@ def peak_memory_mib(samples_per_domain: int, workers: int) -> float:
     """Peak RSS (MiB) of the collect process and of its largest worker, run apart."""
     code = (
         "import resource, sys, tempfile, pathlib\n"
-        "from esc_cli.collect import CollectConfig, collect\n"
+        "from esc_cli.pretrain.collect import CollectConfig, collect\n"
         "out = pathlib.Path(tempfile.mkdtemp()) / 'd'\n"
         f"collect(CollectConfig(domains=2, samples_per_domain={samples_per_domain}),"
         f" workers={workers}, out=out, quiet=True)\n"

@@ -19,15 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from esc_cli import diagnose as dg
-from esc_cli.artifacts import open_artifact
-from esc_cli.domains import N_ACTIONS
-from esc_cli.embodied_set import load_set
-from esc_cli.networks import torch_threads
-from esc_cli.projection import Projection
-from esc_cli.sf import load_sf
-from esc_cli.tables import ViewTable, sf_projector
-from esc_cli.tasks import resolve_task
+from esc_cli.analysis import diagnose as dg
+from esc_cli.base.artifacts import open_artifact
+from esc_cli.downstream.tables import ViewTable, sf_projector
+from esc_cli.downstream.tasks import resolve_task
+from esc_cli.pretrain.domains import N_ACTIONS
+from esc_cli.pretrain.embodied_set import load_set
+from esc_cli.pretrain.networks import torch_threads
+from esc_cli.pretrain.projection import Projection
+from esc_cli.pretrain.sf import load_sf
 
 BUDGET_S = 180.0
 

@@ -3,7 +3,7 @@
     python benchmarks/finetune.py [--steps 5000] [--seeds 16] [--task MiniGrid-Empty-8x8-v0]
 
 Times, in one process and one torch thread each (``--threads`` for more), denormals flushed
-to zero as ``esc finetune`` trains (:func:`esc_cli.networks.torch_threads`):
+to zero as ``esc finetune`` trains (:func:`esc_cli.pretrain.networks.torch_threads`):
 - ``plain``: the reference, a DQN loop as CleanRL writes it (nn.Sequential MLP 147->128->128
   ->6, batch 32, numpy replay, MiniGrid's own env and view), one seed;
 - ``esc 1`` and ``esc N``: esc finetune's loop (dqn-no-text with the same network, batch and
@@ -41,10 +41,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from esc_cli import finetune as ft
-from esc_cli.agents import Agent
-from esc_cli.networks import torch_threads
-from esc_cli.tasks import resolve_task
+from esc_cli.downstream import finetune as ft
+from esc_cli.downstream.agents import Agent
+from esc_cli.downstream.tasks import resolve_task
+from esc_cli.pretrain.networks import torch_threads
 
 
 def plain_dqn(task: str, steps: int, train_frequency: int, seed: int = 0) -> float:

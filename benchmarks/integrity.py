@@ -14,7 +14,7 @@ import json
 import time
 from pathlib import Path
 
-from esc_cli.artifacts import data_files, open_artifact, verify
+from esc_cli.base.artifacts import data_files, open_artifact, verify
 
 
 def best(fn, repeats: int) -> float:

@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from esc_cli.artifacts import dir_bytes
-from esc_cli.collect import ARRAYS, CollectConfig, collect
-from esc_cli.minari_io import export_minari, import_minari, require_minari, using_root
+from esc_cli.base.artifacts import dir_bytes
+from esc_cli.interop.minari_io import export_minari, import_minari, require_minari, using_root
+from esc_cli.pretrain.collect import ARRAYS, CollectConfig, collect
 
 
 def main() -> None:

@@ -16,8 +16,8 @@ import time
 
 import torch
 
-from esc_cli import projection as projection_module
-from esc_cli.projection import Projection
+from esc_cli.pretrain import projection as projection_module
+from esc_cli.pretrain.projection import Projection
 
 
 def rate(fn, batch: int, seconds: float, sync) -> float:

@@ -22,9 +22,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from esc_cli import finetune as ft
-from esc_cli import raybackend
-from esc_cli.collect import CollectConfig, collect
+from esc_cli.downstream import finetune as ft
+from esc_cli.pretrain.collect import CollectConfig, collect
+from esc_cli.runners import raybackend
 
 
 def timed(fn):

@@ -22,8 +22,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from esc_cli import finetune as ft
-from esc_cli.networks import torch_threads
+from esc_cli.downstream import finetune as ft
+from esc_cli.pretrain.networks import torch_threads
 
 
 class Timed:

@@ -22,11 +22,11 @@ import time
 
 import torch
 
-from esc_cli.artifacts import open_artifact
-from esc_cli.data import RandomBatches, open_dataset, split
-from esc_cli.networks import VAE, DomainClassifier, JSDDiscriminator, SFNet
-from esc_cli.sf import FIELDS, Heads, SFConfig, polyak, step_losses
-from esc_cli.vae import to_tensor
+from esc_cli.base.artifacts import open_artifact
+from esc_cli.base.data import RandomBatches, open_dataset, split
+from esc_cli.pretrain.networks import VAE, DomainClassifier, JSDDiscriminator, SFNet
+from esc_cli.pretrain.sf import FIELDS, Heads, SFConfig, polyak, step_losses
+from esc_cli.pretrain.vae import to_tensor
 
 
 def rate(fn, steps: int, batch_size: int) -> float:

@@ -10,8 +10,10 @@ from typing import Annotated
 
 import typer
 
-from esc_cli import stopping
-from esc_cli.artifacts import EscError, open_artifact
+from esc_cli.base import stopping
+from esc_cli.base.artifacts import EscError, open_artifact
+from esc_cli.base.console import console, report, summary_table, verify_table
+from esc_cli.base.raysession import check_backend
 from esc_cli.clicommon import (
     Backend,
     BatchSize,
@@ -37,10 +39,8 @@ from esc_cli.clicommon import (
 )
 from esc_cli.climinari import export_app, import_app
 from esc_cli.clistudy import study_app
-from esc_cli.console import console, report, summary_table, verify_table
-from esc_cli.protocol import expand, parse_epsilons
-from esc_cli.raybackend import finetune_runs
-from esc_cli.raysession import check_backend
+from esc_cli.downstream.protocol import expand, parse_epsilons
+from esc_cli.runners.raybackend import finetune_runs
 
 app = typer.Typer(
     help="esc: pre-train an embodied set on MiniGrid and reuse it to learn new tasks.",
@@ -83,7 +83,7 @@ def ls(
     """List every artifact under a directory: kind, id, path, created, config, headline."""
     from rich.console import Console
 
-    from esc_cli import listing
+    from esc_cli.base import listing
 
     listing.check_kind(kind)
     entries = listing.find(directory)
@@ -113,7 +113,7 @@ def verify(
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Re-hash an artifact's files against its manifest: ok, missing, changed, unexpected."""
-    from esc_cli.artifacts import verify as run_verify
+    from esc_cli.base.artifacts import verify as run_verify
 
     results = run_verify(path, inputs=inputs)
     if as_json:
@@ -143,7 +143,7 @@ def collect(
     as_json: Json = False,
 ) -> None:
     """Collect reward-free uniform-random experience in the pre-training domains."""
-    from esc_cli import collect as stage
+    from esc_cli.pretrain import collect as stage
 
     config = stage.CollectConfig(
         domains=domains,
@@ -182,7 +182,7 @@ def train_vae(
     as_json: Json = False,
 ) -> None:
     """Train the VAE that maps a view x to features phi (Sec. 3.1)."""
-    from esc_cli import vae as stage
+    from esc_cli.pretrain import vae as stage
 
     config = stage.VAEConfig(latent_dim=latent_dim, hidden=hidden, steps=steps,
                              batch_size=batch_size, lr=lr, beta=beta, seed=seed,
@@ -234,7 +234,7 @@ def train_sf(
     as_json: Json = False,
 ) -> None:
     """Train domain-invariant successor features psi(x, a) (Sec. 3.2, App. A)."""
-    from esc_cli import sf as stage
+    from esc_cli.pretrain import sf as stage
 
     config = stage.SFConfig(gamma=gamma, cumulant=cumulant, lambda_u=lambda_u,
                             lambda_l=lambda_l, steps=steps,
@@ -271,7 +271,7 @@ def build_set(
     as_json: Json = False,
 ) -> None:
     """Cluster successor features into the embodied set of prototypes (Algorithm 1)."""
-    from esc_cli import embodied_set as stage
+    from esc_cli.pretrain import embodied_set as stage
 
     config = stage.BuildSetConfig(k=k, fit_samples=fit_samples, seed=seed, max_iter=max_iter,
                                   tol=tol, init=init)
@@ -326,7 +326,7 @@ def finetune(
     as_json: Json = False,
 ) -> None:
     """Train downstream agents: dqn-embodied (Algorithm 2) and the baselines."""
-    from esc_cli import finetune as stage
+    from esc_cli.downstream import finetune as stage
 
     overrides = {}
     for item in hp or []:
@@ -377,7 +377,7 @@ def diagnose(
     as_json: Json = False,
 ) -> None:
     """Can this set carry value for this task? Coverage, value alignment, offline Algorithm 2."""
-    from esc_cli import diagnose as stage
+    from esc_cli.analysis import diagnose as stage
 
     config = stage.DiagnoseConfig(task=task, episodes=episodes, replay_episodes=replay_episodes,
                                   seed=seed, room_size=room_size, boxes=boxes,
@@ -423,7 +423,7 @@ def eval_(
     as_json: Json = False,
 ) -> None:
     """Compare runs of one task: curves with bootstrap bands and a summary table."""
-    from esc_cli import report as stage
+    from esc_cli.analysis import report as stage
 
     config = stage.EvalConfig(
         threshold=threshold, bootstrap_samples=bootstrap_samples, seed=seed,
@@ -456,7 +456,7 @@ def pipeline(
 ) -> None:
     """Run the whole chain, reusing finished stages: pre-training (collect to build-set),
     the scale's study (studies/pipeline-<scale>.toml) on the set it built, and eval."""
-    from esc_cli import pipeline as stage
+    from esc_cli.runners import pipeline as stage
 
     stage.pipeline(scale, task=task, out=out, workers=workers or os.cpu_count() or 1,
                    device=device, tensorboard=tensorboard, backend=backend,
@@ -464,7 +464,7 @@ def pipeline(
 
 
 def main() -> None:
-    from esc_cli.artifacts import COMMAND_ENV
+    from esc_cli.base.artifacts import COMMAND_ENV
 
     # recorded in partial directories, so esc ls can say how to resume (workers inherit it)
     os.environ[COMMAND_ENV] = json.dumps(["esc", *sys.argv[1:]])

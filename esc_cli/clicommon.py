@@ -10,9 +10,9 @@ from typing import Annotated
 import typer
 from rich.markup import escape
 
-from esc_cli import stopping
-from esc_cli.artifacts import EscError, abandon_open_writers, verify_inputs
-from esc_cli.console import console
+from esc_cli.base import stopping
+from esc_cli.base.artifacts import EscError, abandon_open_writers, verify_inputs
+from esc_cli.base.console import console
 
 Out = Annotated[
     Path | None,

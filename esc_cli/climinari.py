@@ -9,6 +9,7 @@ from typing import Annotated
 
 import typer
 
+from esc_cli.base.console import console, pairs_table, report
 from esc_cli.clicommon import (
     Force,
     Json,
@@ -16,7 +17,6 @@ from esc_cli.clicommon import (
     Out,
     user_errors,
 )
-from esc_cli.console import console, pairs_table, report
 
 export_app = typer.Typer(help="Write esc artifacts in other tools' formats.",
                          no_args_is_help=True)
@@ -36,7 +36,7 @@ def export_minari(
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Write a dataset as a Minari dataset: one episode per esc episode, rewards 0."""
-    from esc_cli import minari_io
+    from esc_cli.interop import minari_io
 
     result = minari_io.export_minari(dataset, dataset_id, minari_path=minari_path, force=force,
                                      quiet=as_json)
@@ -68,7 +68,7 @@ def import_minari(
     as_json: Json = False,
 ) -> None:
     """Turn a local Minari dataset of MiniGrid views into a dataset artifact."""
-    from esc_cli import minari_io
+    from esc_cli.interop import minari_io
 
     artifact, skipped = minari_io.import_minari(
         dataset_id, out=out, minari_path=minari_path, domain_labels=domain_labels,

@@ -1,4 +1,4 @@
-"""`esc study run|status|report`: a comparison declared in one TOML file (esc_cli.study)."""
+"""`esc study run|status|report`: a comparison declared in one TOML file (esc_cli.runners.study)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,13 @@ from typing import Annotated
 
 import typer
 
+from esc_cli.base.console import console
 from esc_cli.clicommon import (
     Backend,
     RayAddress,
     Tensorboard,
     user_errors,
 )
-from esc_cli.console import console
 
 study_app = typer.Typer(help="A comparison (tasks × arms × seeds) declared in one TOML file: "
                         "run what is missing, see its state, report it.",
@@ -46,8 +46,8 @@ def study_run(
 ) -> None:
     """Run every run of the study that is not complete (resuming interrupted ones), keep each
     as it finishes, then print the grid."""
-    from esc_cli import study as stage
-    from esc_cli.studyfile import load_study
+    from esc_cli.runners import study as stage
+    from esc_cli.runners.studyfile import load_study
 
     study = load_study(file)
     rows = stage.run(study, backend=backend, address=ray_address,
@@ -66,8 +66,8 @@ def study_status(
                                           "state, path}, ...]} on stdout.")] = False,
 ) -> None:
     """The study's grid: each run's id and state (complete, partial, missing); runs nothing."""
-    from esc_cli import study as stage
-    from esc_cli.studyfile import load_study
+    from esc_cli.runners import study as stage
+    from esc_cli.runners.studyfile import load_study
 
     study = load_study(file)
     rows = stage.status(study, only)
@@ -92,9 +92,9 @@ def study_report(
 ) -> None:
     """esc eval's report per task over the complete runs, and study.md / study.json /
     study.png across the tasks."""
-    from esc_cli.report import EvalConfig
-    from esc_cli.studyfile import load_study
-    from esc_cli.studyreport import report as run_report
+    from esc_cli.analysis.report import EvalConfig
+    from esc_cli.runners.studyfile import load_study
+    from esc_cli.runners.studyreport import report as run_report
 
     study = load_study(file)
     run_report(study, out, EvalConfig(eval_epsilon=eval_epsilon, min_seeds=min_seeds))

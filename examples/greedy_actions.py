@@ -20,11 +20,11 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from esc_cli import finetune as ft
-from esc_cli.artifacts import open_artifact
-from esc_cli.domains import VIEW
-from esc_cli.networks import torch_threads
-from esc_cli.tasks import TaskEnv, resolve_task
+from esc_cli.base.artifacts import open_artifact
+from esc_cli.downstream import finetune as ft
+from esc_cli.downstream.tasks import TaskEnv, resolve_task
+from esc_cli.pretrain.domains import VIEW
+from esc_cli.pretrain.networks import torch_threads
 
 ACTIONS = ("left", "right", "forward", "pickup", "drop", "toggle")
 STUCK_TAIL = 20  # an episode is stuck when it times out after this many same no-op steps

@@ -2,7 +2,7 @@
 
     python examples/keep_curves.py RUN DEST
 
-The logic lives in :mod:`esc_cli.keep` (``esc study`` keeps every run it finishes the same
+The logic lives in :mod:`esc_cli.base.keep` (``esc study`` keeps every run it finishes the same
 way); this is its command line. DEST gets the run's manifest, with the same id,
 ``runtime.weights`` false and only the curves listed; ``esc verify DEST`` and
 ``esc eval --runs DEST`` accept it.
@@ -14,8 +14,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from esc_cli.artifacts import EscError
-from esc_cli.keep import keep_curves
+from esc_cli.base.artifacts import EscError
+from esc_cli.base.keep import keep_curves
 
 
 def main() -> None:

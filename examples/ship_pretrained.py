@@ -13,7 +13,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from esc_cli.artifacts import verify_one
+from esc_cli.base.artifacts import verify_one
 
 source, name = Path(sys.argv[1]), sys.argv[2]
 target = Path("pretrained") / name

@@ -2,7 +2,7 @@
 
 import sys
 
-from esc_cli.artifacts import open_artifact
+from esc_cli.base.artifacts import open_artifact
 
 COLUMNS = ("pairs", "prototypes_hit", "pairs_per_prototype_median", "distance_median_task",
            "distance_median_pretrain", "value_r2_prototype", "value_r2_pair",

@@ -31,9 +31,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from esc_cli.evaluation import env_seed
-from esc_cli.networks import torch_threads
-from esc_cli.tasks import TaskEnv, resolve_task
+from esc_cli.downstream.evaluation import env_seed
+from esc_cli.downstream.tasks import TaskEnv, resolve_task
+from esc_cli.pretrain.networks import torch_threads
 
 ACTIONS = ("left", "right", "forward", "pickup", "drop", "toggle")
 STUCK_TAIL = 20
@@ -117,7 +117,7 @@ def summarise(rows: list[dict]) -> dict:
 
 def checkpoint_runner(path: Path, task: str, seeds: int, seed: int):
     """A dqn Runner (default hyperparameters) holding a checkpoint's Q and tables."""
-    from esc_cli import finetune as ft
+    from esc_cli.downstream import finetune as ft
 
     config = ft.FinetuneConfig(task=task, method="dqn", seeds=seeds, eval_episodes=1,
                                seed=seed)

@@ -16,7 +16,7 @@ TINY_SAMPLES_PER_DOMAIN = 700  # 3 x 700 = 2,100 samples: every stage runs in se
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
     """A real 3-domain dataset artifact (collect on real minigrid envs, real zarr)."""
-    from esc_cli.collect import CollectConfig, collect
+    from esc_cli.pretrain.collect import CollectConfig, collect
 
     out = tmp_path_factory.mktemp("artifacts") / "dataset"
     config = CollectConfig(
@@ -29,9 +29,9 @@ def tiny_dataset(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_set(tiny_dataset, tmp_path_factory):
     """A real vae -> sf -> set chain on the tiny dataset, with tiny step counts."""
-    from esc_cli.embodied_set import BuildSetConfig, build_set
-    from esc_cli.sf import SFConfig, train_sf
-    from esc_cli.vae import VAEConfig, train_vae
+    from esc_cli.pretrain.embodied_set import BuildSetConfig, build_set
+    from esc_cli.pretrain.sf import SFConfig, train_sf
+    from esc_cli.pretrain.vae import VAEConfig, train_vae
 
     root = tmp_path_factory.mktemp("pretrained")
     vae, _ = train_vae(VAEConfig(latent_dim=8, hidden=32, steps=20, batch_size=64,
@@ -69,7 +69,7 @@ def rewrite_manifest(path, edit) -> None:
     """Change an artifact's manifest by hand as a *consistent* other artifact would have it:
     ``edit(manifest)``, then the id recomputed from the edited config (a hand edit that
     leaves the old id is damage, tested on its own)."""
-    from esc_cli.artifacts import expected_id
+    from esc_cli.base.artifacts import expected_id
 
     manifest = json.loads((path / "manifest.json").read_text())
     edit(manifest)
@@ -81,7 +81,7 @@ def rewrite_manifest(path, edit) -> None:
 def finetune_interrupt(monkeypatch):
     """``.at(step)``: from then on a finetune run raises KeyboardInterrupt (as Ctrl-C would)
     when it reaches ``step``; ``.off()`` lets runs go on again."""
-    from esc_cli import finetune as ft
+    from esc_cli.downstream import finetune as ft
 
     plain_step = ft.Runner.env_step
 

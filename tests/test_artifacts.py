@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from esc_cli.artifacts import (
+from esc_cli.base.artifacts import (
     SCHEMAS,
     ArtifactWriter,
     EscError,
@@ -132,10 +132,10 @@ def test_lineage_survives_a_change_of_working_directory(tmp_path, monkeypatch):
 @pytest.fixture(scope="module")
 def chain_root(tmp_path_factory):
     """A real dataset -> vae -> sf -> set chain under one directory, tiny sizes."""
-    from esc_cli.collect import CollectConfig, collect
-    from esc_cli.embodied_set import BuildSetConfig, build_set
-    from esc_cli.sf import SFConfig, train_sf
-    from esc_cli.vae import VAEConfig, train_vae
+    from esc_cli.pretrain.collect import CollectConfig, collect
+    from esc_cli.pretrain.embodied_set import BuildSetConfig, build_set
+    from esc_cli.pretrain.sf import SFConfig, train_sf
+    from esc_cli.pretrain.vae import VAEConfig, train_vae
 
     root = tmp_path_factory.mktemp("tree") / "pipeline"
     ds, _ = collect(CollectConfig(domains=2, samples_per_domain=400, episode_length=40),
@@ -179,7 +179,7 @@ def test_a_moved_tree_keeps_its_lineage(chain_root, tmp_path, monkeypatch):
         assert result.exit_code == 0, result.output
         from rich.console import Console
 
-        from esc_cli.console import summary_table
+        from esc_cli.base.console import summary_table
 
         wide = Console(width=400, record=True)
         wide.print(summary_table(open_artifact(moved / "set")))

@@ -9,9 +9,9 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from esc_cli.artifacts import open_artifact
+from esc_cli.base.artifacts import open_artifact
 from esc_cli.cli import app
-from esc_cli.embodied_set import (
+from esc_cli.pretrain.embodied_set import (
     BuildSetConfig,
     build_set,
     distinct,
@@ -19,7 +19,7 @@ from esc_cli.embodied_set import (
     kmeans,
     load_set,
 )
-from esc_cli.projection import Projection
+from esc_cli.pretrain.projection import Projection
 
 runner = CliRunner()
 
@@ -114,8 +114,8 @@ def test_fit_ranges_spread_over_domains():
 @pytest.fixture(scope="session")
 def tiny_sf(tiny_dataset, tmp_path_factory):
     """A tiny but real vae and sf trained on the tiny dataset (a few steps each)."""
-    from esc_cli.sf import SFConfig, train_sf
-    from esc_cli.vae import VAEConfig, train_vae
+    from esc_cli.pretrain.sf import SFConfig, train_sf
+    from esc_cli.pretrain.vae import VAEConfig, train_vae
 
     root = tmp_path_factory.mktemp("set_inputs")
     vae, _ = train_vae(VAEConfig(latent_dim=8, hidden=32, steps=20, batch_size=64,
@@ -155,8 +155,8 @@ def test_set_artifact_layout_and_metrics(tiny_set, tiny_dataset, tiny_sf):
 
 def test_counts_and_inertia_match_a_direct_assignment(tiny_set, tiny_dataset, tiny_sf):
     """Recompute psi of every sample directly and project it: same counts, same inertia."""
-    from esc_cli.data import open_dataset
-    from esc_cli.sf import load_sf
+    from esc_cli.base.data import open_dataset
+    from esc_cli.pretrain.sf import load_sf
 
     group = open_dataset(tiny_dataset)
     net = load_sf(tiny_sf)
@@ -238,7 +238,7 @@ def test_wrong_artifact_kinds(tiny_dataset, tiny_sf, tmp_path):
 
 
 def test_sf_of_another_dataset_is_refused(tiny_sf, tmp_path):
-    from esc_cli.collect import CollectConfig, collect
+    from esc_cli.pretrain.collect import CollectConfig, collect
 
     other, _ = collect(CollectConfig(domains=1, samples_per_domain=100, episode_length=20,
                                      seed=1), out=tmp_path / "other_ds", quiet=True)

@@ -14,10 +14,10 @@ import pytest
 import zarr
 from typer.testing import CliRunner
 
-from esc_cli import collect as collect_module
-from esc_cli.artifacts import open_artifact
+from esc_cli.base.artifacts import open_artifact
 from esc_cli.cli import app
-from esc_cli.collect import ARRAYS, CollectConfig, collect
+from esc_cli.pretrain import collect as collect_module
+from esc_cli.pretrain.collect import ARRAYS, CollectConfig, collect
 
 runner = CliRunner()
 SMALL = CollectConfig(domains=3, samples_per_domain=500, episode_length=40, seed=7)

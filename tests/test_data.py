@@ -5,8 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from esc_cli.artifacts import EscError
-from esc_cli.data import LoaderState, RandomBatches, iter_batches, open_dataset, segments, split
+from esc_cli.base.artifacts import EscError
+from esc_cli.base.data import (
+    LoaderState,
+    RandomBatches,
+    iter_batches,
+    open_dataset,
+    segments,
+    split,
+)
 
 FIELDS = ("obs", "domain", "episode", "step")
 

@@ -11,15 +11,15 @@ import torch
 from safetensors.torch import save_file
 from typer.testing import CliRunner
 
-from esc_cli import diagnose as dg
-from esc_cli.artifacts import ArtifactWriter, open_artifact
+from esc_cli.analysis import diagnose as dg
+from esc_cli.base.artifacts import ArtifactWriter, open_artifact
 from esc_cli.cli import app
-from esc_cli.embodied_set import SET_FILE
-from esc_cli.networks import torch_threads
-from esc_cli.projection import Projection
-from esc_cli.sf import load_sf
-from esc_cli.tables import ViewTable, sf_projector
-from esc_cli.tasks import resolve_task
+from esc_cli.downstream.tables import ViewTable, sf_projector
+from esc_cli.downstream.tasks import resolve_task
+from esc_cli.pretrain.embodied_set import SET_FILE
+from esc_cli.pretrain.networks import torch_threads
+from esc_cli.pretrain.projection import Projection
+from esc_cli.pretrain.sf import load_sf
 
 SMALL = {"episodes": 20, "replay_episodes": 40, "max_episode_steps": 30}
 METRICS = ("pairs", "views", "prototypes_hit", "k", "pairs_per_prototype_median",

@@ -10,7 +10,7 @@ from gymnasium.utils.env_checker import check_env
 from minigrid.core.world_object import Box, Key
 from minigrid.minigrid_env import MiniGridEnv
 
-from esc_cli.domains import (
+from esc_cli.pretrain.domains import (
     N_DOMAINS,
     DomainEnv,
     free_cells_connected,

@@ -11,9 +11,9 @@ import pytest
 from scipy import stats as stats_module
 from typer.testing import CliRunner
 
-from esc_cli import report as stage
-from esc_cli import stats
-from esc_cli.artifacts import ArtifactWriter, open_artifact
+from esc_cli.analysis import report as stage
+from esc_cli.analysis import stats
+from esc_cli.base.artifacts import ArtifactWriter, open_artifact
 from esc_cli.cli import app
 
 runner = CliRunner()
@@ -303,7 +303,7 @@ def test_the_papers_claims_are_judged_by_evals_rule(tmp_path):
 
 
 def test_a_claim_does_not_hold_when_one_comparison_goes_the_other_way():
-    from esc_cli.claims import judge
+    from esc_cli.analysis.claims import judge
     assert judge(["ahead", "ahead"], "ahead") == "holds"
     assert judge(["ahead", "not distinguishable"], "ahead") == "not distinguishable"
     assert judge(["ahead", "behind", "not distinguishable"], "ahead") == "does not hold"

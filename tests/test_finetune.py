@@ -12,12 +12,12 @@ import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
-from esc_cli import agents, tables
-from esc_cli import finetune as ft
 from esc_cli.cli import app
-from esc_cli.networks import torch_threads
-from esc_cli.qnets import BatchedLinear, BatchedMLP, per_seed_mse
-from esc_cli.tasks import resolve_task
+from esc_cli.downstream import agents, tables
+from esc_cli.downstream import finetune as ft
+from esc_cli.downstream.qnets import BatchedLinear, BatchedMLP, per_seed_mse
+from esc_cli.downstream.tasks import resolve_task
+from esc_cli.pretrain.networks import torch_threads
 
 FAST = {"learning_starts": 50, "target_network_frequency": 100, "batch_size": 8,
         "hidden": (16, 16)}
@@ -130,7 +130,7 @@ def test_q_target_mix_0_is_exactly_dqns_target_and_1_is_algorithm2(tiny_set):
 
 
 def test_v_input_psi_feeds_v_proj_psi_itself(tiny_set):
-    from esc_cli.sf import load_sf
+    from esc_cli.pretrain.sf import load_sf
 
     r = filled_embodied_runner(tiny_set, v_input="psi")
     assert "psi" in r.views.values and "protos" not in r.views.values
@@ -209,8 +209,8 @@ def test_dqn_embodied_seed_is_the_same_alone_or_among_others(tiny_set):
 
 # -- the projection, the VAE features and er's buffer -----------------------------------------
 def test_projection_uses_the_view_alone(tiny_set):
-    from esc_cli.embodied_set import load_set
-    from esc_cli.sf import load_sf
+    from esc_cli.pretrain.embodied_set import load_set
+    from esc_cli.pretrain.sf import load_sf
 
     r = runner(small("dqn-embodied", 2, task="MiniGrid-Fetch-5x5-N2-v0"), tiny_set.path)
     for t in range(120):
@@ -227,7 +227,7 @@ def test_projection_uses_the_view_alone(tiny_set):
 
 
 def test_dqn_vae_feeds_the_frozen_vae_mean(tiny_set):
-    from esc_cli.vae import load_vae
+    from esc_cli.pretrain.vae import load_vae
 
     r = runner(small("dqn-vae", 1), tiny_set.path)
     for t in range(30):
@@ -241,8 +241,8 @@ def test_dqn_vae_feeds_the_frozen_vae_mean(tiny_set):
 
 
 def test_er_buffer_holds_the_whole_pretraining_dataset(tiny_set, tiny_dataset, monkeypatch):
-    from esc_cli.data import open_dataset
-    from esc_cli.tasks import status_from_view
+    from esc_cli.base.data import open_dataset
+    from esc_cli.downstream.tasks import status_from_view
 
     monkeypatch.setattr(tables.PretrainData, "READ_ROWS", 512)  # read in 5 blocks: ids must agree
     r = runner(small("er", 2), tiny_set.path)

@@ -64,10 +64,25 @@ def test_no_import_circle():
 
 # one module per stage and runner (a fresh interpreter each costs ~2 s of torch's import, so
 # not all of them); each pulls in everything below it
-ON_THEIR_OWN = ("esc_cli.artifacts", "esc_cli.collect", "esc_cli.vae", "esc_cli.sf",
-                "esc_cli.embodied_set", "esc_cli.diagnose", "esc_cli.finetune",
-                "esc_cli.report", "esc_cli.study", "esc_cli.pipeline", "esc_cli.minari_io",
-                "esc_cli.cli")
+ON_THEIR_OWN = ("esc_cli.base.artifacts", "esc_cli.pretrain.collect", "esc_cli.pretrain.vae",
+                "esc_cli.pretrain.sf", "esc_cli.pretrain.embodied_set",
+                "esc_cli.analysis.diagnose", "esc_cli.downstream.finetune",
+                "esc_cli.analysis.report", "esc_cli.runners.study", "esc_cli.runners.pipeline",
+                "esc_cli.interop.minari_io", "esc_cli.cli")
+
+
+LAYER_PACKAGES = ("esc_cli.base", "esc_cli.pretrain", "esc_cli.downstream", "esc_cli.analysis",
+                  "esc_cli.runners", "esc_cli.interop")
+
+
+@pytest.mark.parametrize("name", LAYER_PACKAGES)
+def test_each_layer_package_imports_on_its_own(name):
+    """Each layer's folder, and every module in it, imports in a fresh interpreter."""
+    inside = [m for m in modules() if m.startswith(name + ".")]
+    assert inside, name
+    code = "; ".join(f"import {m}" for m in [name, *inside])
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-2000:]
 
 
 @pytest.mark.parametrize("name", ON_THEIR_OWN)
@@ -89,7 +104,7 @@ def layers() -> dict[str, str]:
     names of each row, leaving out what stands in parentheses)."""
     import re
 
-    known = {name.split(".", 1)[1] for name in modules() if "." in name}
+    known = {name.rsplit(".", 1)[1]: name for name in modules() if "." in name}
     found = {}
     for line in ARCHITECTURE.read_text().splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
@@ -97,13 +112,14 @@ def layers() -> dict[str, str]:
             continue
         for name in re.findall(r"`([\w]+)`", re.sub(r"\([^)]*\)", "", cells[1])):
             if name in known:
-                found[f"esc_cli.{name}"] = cells[0]
+                found[known[name]] = cells[0]
     return found
 
 
 def test_every_module_has_a_layer_and_imports_point_down():
     placed = layers()
-    missing = sorted(set(modules()) - set(placed) - {"esc_cli"})
+    packages = {name for name, path in modules().items() if path.name == "__init__.py"}
+    missing = sorted(set(modules()) - set(placed) - packages)
     assert not missing, f"not in docs/architecture.md's layer table: {missing}"
     known = set(modules())
     upward = [f"{name} ({placed[name]}) imports {other} ({placed[other]})"

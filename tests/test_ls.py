@@ -10,11 +10,11 @@ import sys
 import pytest
 from typer.testing import CliRunner
 
-from esc_cli import finetune as ft
-from esc_cli.artifacts import COMMAND_ENV
+from esc_cli.base.artifacts import COMMAND_ENV
 from esc_cli.cli import app
-from esc_cli.finetune import METHODS
-from esc_cli.networks import torch_threads
+from esc_cli.downstream import finetune as ft
+from esc_cli.downstream.finetune import METHODS
+from esc_cli.pretrain.networks import torch_threads
 
 pytestmark = pytest.mark.xdist_group("smoke_pipeline")  # built once, on one worker
 

@@ -19,11 +19,11 @@ import zarr
 from minari.data_collector import EpisodeBuffer
 from typer.testing import CliRunner
 
-from esc_cli.artifacts import ArtifactWriter, open_artifact
+from esc_cli.base.artifacts import ArtifactWriter, open_artifact
 from esc_cli.cli import app
-from esc_cli.collect import ARRAYS, CollectConfig, collect, create_store
-from esc_cli.minari_io import using_root
-from esc_cli.vae import VAEConfig, train_vae
+from esc_cli.interop.minari_io import using_root
+from esc_cli.pretrain.collect import ARRAYS, CollectConfig, collect, create_store
+from esc_cli.pretrain.vae import VAEConfig, train_vae
 
 runner = CliRunner()
 ID = "esc/tiny-random-v0"

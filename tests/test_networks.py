@@ -1,6 +1,6 @@
 import torch
 
-from esc_cli.networks import torch_threads
+from esc_cli.pretrain.networks import torch_threads
 
 DENORMAL = 1e-39  # below float32's smallest normal number, 1.18e-38
 
@@ -16,7 +16,7 @@ def test_torch_threads_sets_threads_and_flushes_denormals_then_restores():
 
 
 def text_case(n=3, t=11, b=5, seed=0):
-    from esc_cli.qnets import BatchedMLP, TextInput
+    from esc_cli.downstream.qnets import BatchedMLP, TextInput
 
     gen = torch.Generator().manual_seed(seed)
     table = torch.randn(t, 384, generator=gen)

@@ -9,11 +9,11 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from esc_cli import pipeline
-from esc_cli.artifacts import open_artifact
+from esc_cli.base.artifacts import open_artifact
 from esc_cli.cli import app
-from esc_cli.finetune import METHODS
-from esc_cli.studyfile import load_study
+from esc_cli.downstream.finetune import METHODS
+from esc_cli.runners import pipeline
+from esc_cli.runners.studyfile import load_study
 
 pytestmark = pytest.mark.xdist_group("smoke_pipeline")  # built once, on one worker
 
@@ -55,7 +55,8 @@ def test_unknown_scale_is_one_line(tmp_path):
 # each scale's downstream settings before they moved into studies/pipeline-<scale>.toml
 # (seeds, steps, eval_every, eval_episodes, task options, the hp every method shares)
 DOWNSTREAM = {
-    "smoke": (2, 2_000, 1_000, 5, {"room_size": 6, "boxes": 1, "max_episode_steps": 50}, {}),
+    "smoke": (2, 2_000, 1_000, 5, {"room_size": 6, "boxes": 1, "max_episode_steps": 50},
+              {"hidden": [64, 64]}),
     "small": (4, 80_000, 10_000, 20, {"room_size": 6, "boxes": 1, "max_episode_steps": 100},
               {"train_frequency": 4}),
     "paper": (100, 300_000, 10_000, 50, {"room_size": 6, "boxes": 1, "max_episode_steps": 100},
@@ -75,7 +76,8 @@ def test_each_scale_names_a_study_of_the_five_methods_with_its_settings(scale, t
         assert (c.task, c.method, c.seeds, c.steps, c.eval_every, c.eval_episodes) == (
             "put-near", cell.arm, seeds, steps, every, episodes)
         assert (c.room_size, c.boxes, c.max_episode_steps) == tuple(options.values())
-        assert {k: int(v) for k, v in c.hyper.items()} == hyper
+        assert c.hyper == {k: ",".join(map(str, v)) if isinstance(v, list) else str(v)
+                           for k, v in hyper.items()}  # as --hp gives them
     moved = load_study(file, dir=tmp_path / "out")  # the pipeline's directory in place of dir
     assert [c.kept for c in moved.cells] == [tmp_path / "out" / "runs" / m for m in METHODS]
 
@@ -110,7 +112,8 @@ def test_bad_task_or_study_is_one_line_before_pretraining(studies, args, message
         (tmp_path / "studies").mkdir()
         if studies == "bad":
             (tmp_path / "studies" / "pipeline-smoke.toml").write_text(
-                text.replace("seeds = 2", "seeds = 2\nhp = { learning_rat = 1 }"))
+                text.replace("hp = { hidden = [64, 64] }",
+                             "hp = { hidden = [64, 64], learning_rat = 1 }"))
     result = runner.invoke(app, ["pipeline", "--scale", "smoke", *args,
                                  "--out", str(tmp_path / "p")])
     assert result.exit_code == 2, result.output

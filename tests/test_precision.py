@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from esc_cli import finetune as ft
-from esc_cli.networks import torch_threads
-from esc_cli.qnets import BatchedMLP, per_seed_mse
+from esc_cli.downstream import finetune as ft
+from esc_cli.downstream.qnets import BatchedMLP, per_seed_mse
+from esc_cli.pretrain.networks import torch_threads
 from tests.test_finetune import runner, small
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from esc_cli import projection as projection_module
-from esc_cli.projection import Projection
+from esc_cli.pretrain import projection as projection_module
+from esc_cli.pretrain.projection import Projection
 
 
 def brute_force(psi: torch.Tensor, prototypes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

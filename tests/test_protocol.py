@@ -13,13 +13,13 @@ import torch
 from minigrid.wrappers import OneHotPartialObsWrapper
 from typer.testing import CliRunner
 
-from esc_cli import agents, tables
-from esc_cli import finetune as ft
-from esc_cli.artifacts import artifact_id
+from esc_cli.base.artifacts import artifact_id
 from esc_cli.cli import app
-from esc_cli.hyper import hyper_config, make_hyper
-from esc_cli.networks import torch_threads
-from esc_cli.tasks import make_minigrid_env, resolve_task
+from esc_cli.downstream import agents, tables
+from esc_cli.downstream import finetune as ft
+from esc_cli.downstream.hyper import hyper_config, make_hyper
+from esc_cli.downstream.tasks import make_minigrid_env, resolve_task
+from esc_cli.pretrain.networks import torch_threads
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = {"learning_starts": 50, "target_network_frequency": 100, "batch_size": 8,
@@ -230,7 +230,7 @@ def test_per_seed_clipping_touches_each_seed_alone():
 
 
 def test_huber_loss_per_seed():
-    from esc_cli.qnets import per_seed_loss
+    from esc_cli.downstream.qnets import per_seed_loss
 
     pred, target = torch.tensor([[0.0, 0.0], [0.0, 0.0]]), torch.tensor([[0.5, 3.0], [1.0, 0]])
     # seed 0: (0.125 + 2.5) / 2, seed 1: (0.5 + 0) / 2
@@ -378,7 +378,7 @@ def test_eval_judges_every_method_against_random(tmp_path):
 
 
 def test_protocol_options_label_runs_apart_unless_shared(tmp_path):
-    from esc_cli.report import load_runs
+    from esc_cli.analysis.report import load_runs
 
     plain, _ = ft.finetune(small("dqn", seeds=1), out=tmp_path / "a", quiet=True,
                            tensorboard=False)

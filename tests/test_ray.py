@@ -17,11 +17,16 @@ import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
-from esc_cli import finetune as ft
-from esc_cli import raybackend, raysession
+from esc_cli.base import raysession
 from esc_cli.cli import app
-from esc_cli.collect import CollectConfig, collect
-from esc_cli.networks import torch_threads
+from esc_cli.downstream import finetune as ft
+from esc_cli.pretrain.collect import CollectConfig, collect
+from esc_cli.pretrain.networks import torch_threads
+from esc_cli.runners import raybackend
+
+# one worker runs every test that starts Ray: a second instance at the same time would break
+# the checks that no Ray process is left (they look at every process of the machine)
+pytestmark = pytest.mark.xdist_group("ray")
 
 ray = pytest.importorskip("ray")
 

@@ -10,12 +10,12 @@ import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
-from esc_cli import sf as sf_stage
-from esc_cli import vae as vae_stage
-from esc_cli.artifacts import EscError
+from esc_cli.base.artifacts import EscError
+from esc_cli.base.data import open_dataset
 from esc_cli.cli import app
-from esc_cli.data import open_dataset
-from esc_cli.networks import (
+from esc_cli.pretrain import sf as sf_stage
+from esc_cli.pretrain import vae as vae_stage
+from esc_cli.pretrain.networks import (
     ONE_HOT_DIM,
     DomainClassifier,
     JSDDiscriminator,
@@ -319,7 +319,7 @@ def test_the_adversary_options_keep_old_ids_and_are_recorded_when_set(tiny_sf):
     """adversary_norm / adversary_steps (ours) are left out of the config at their defaults,
     so the sf artifacts made before them (the shipped paper set's included) keep their ids."""
     assert "adversary_norm" not in tiny_sf.config and "adversary_steps" not in tiny_sf.config
-    from esc_cli.configfields import recorded
+    from esc_cli.base.configfields import recorded
     values = recorded(dataclasses.replace(TINY, adversary_norm=True, adversary_steps=3))
     assert values["adversary_norm"] is True and values["adversary_steps"] == 3
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from esc_cli.artifacts import open_artifact, verify_one
+from esc_cli.base.artifacts import open_artifact, verify_one
 
 ESC = [sys.executable, "-m", "esc_cli"]
 
@@ -128,6 +128,7 @@ def test_sigterm_to_pipeline_ends_its_finetune_workers_and_the_same_command_fini
         assert (runs / name / "manifest.json").read_bytes() == manifest, name
 
 
+@pytest.mark.xdist_group("ray")  # with every test that starts Ray (tests/test_ray.py)
 def test_sigterm_to_a_ray_finetune_ends_its_tasks_and_ray_and_resume_finishes(tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "run"

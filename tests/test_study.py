@@ -17,10 +17,10 @@ import pytest
 from test_signals import descendants, wait_for  # noqa: E402 (the same helpers)
 from typer.testing import CliRunner
 
-from esc_cli.artifacts import open_artifact, verify_one
+from esc_cli.base.artifacts import open_artifact, verify_one
 from esc_cli.cli import app
-from esc_cli.finetune import KNOWN_METHODS, FinetuneConfig, prepare_run
-from esc_cli.studyfile import input_ids, load_study
+from esc_cli.downstream.finetune import KNOWN_METHODS, FinetuneConfig, prepare_run
+from esc_cli.runners.studyfile import input_ids, load_study
 
 ROOT = Path(__file__).resolve().parents[1]
 ESC = [sys.executable, "-m", "esc_cli"]
@@ -304,6 +304,7 @@ def test_a_kept_run_of_another_config_is_refused(tiny_set, tmp_path, reference):
 
 
 # -- two Ray nodes, the worker node's raylet killed mid-study -----------------------------------
+@pytest.mark.xdist_group("ray")  # with every test that starts Ray (tests/test_ray.py)
 def test_a_study_on_two_ray_nodes_survives_a_lost_node(tiny_set, tmp_path, reference):
     pytest.importorskip("ray")
     from ray.cluster_utils import Cluster

@@ -7,8 +7,8 @@ import pytest
 from minigrid.core.world_object import Ball, Box, Key
 from minigrid.minigrid_env import MiniGridEnv
 
-from esc_cli.artifacts import EscError
-from esc_cli.tasks import (
+from esc_cli.base.artifacts import EscError
+from esc_cli.downstream.tasks import (
     BUILTIN_TASKS,
     PutNearEnv,
     TaskEnv,

@@ -11,13 +11,13 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from tensorboard.backend.event_processing.plugin_event_multiplexer import EventMultiplexer
 from typer.testing import CliRunner
 
-from esc_cli import finetune as ft
+from esc_cli.base.tblog import TB_DIR
 from esc_cli.cli import app
-from esc_cli.finetune import METHODS
-from esc_cli.networks import torch_threads
-from esc_cli.sf import SFConfig, train_sf
-from esc_cli.tblog import TB_DIR
-from esc_cli.vae import VAEConfig, train_vae
+from esc_cli.downstream import finetune as ft
+from esc_cli.downstream.finetune import METHODS
+from esc_cli.pretrain.networks import torch_threads
+from esc_cli.pretrain.sf import SFConfig, train_sf
+from esc_cli.pretrain.vae import VAEConfig, train_vae
 
 pytestmark = pytest.mark.xdist_group("smoke_pipeline")  # built once, on one worker
 
@@ -76,7 +76,7 @@ def test_no_tensorboard_writes_none_and_keeps_the_id(tiny_dataset, vae_sf, tmp_p
     assert result.exit_code == 0, result.output
     quiet = tmp_path / "vae"
     assert not (quiet / TB_DIR).exists()
-    from esc_cli.artifacts import open_artifact
+    from esc_cli.base.artifacts import open_artifact
 
     plain = open_artifact(quiet)
     assert plain.manifest["runtime"]["tensorboard"] is False and not event_files(plain)

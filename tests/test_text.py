@@ -6,8 +6,8 @@ import os
 
 import numpy as np
 
-from esc_cli import text
-from esc_cli.text import TEXT_DIM, TextTable, embed
+from esc_cli.downstream import text
+from esc_cli.downstream.text import TEXT_DIM, TextTable, embed
 
 MISSION = "put the green key near the yellow ball"
 

@@ -11,10 +11,10 @@ import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
-from esc_cli import vae as vae_stage
-from esc_cli.artifacts import EscError
+from esc_cli.base.artifacts import EscError
 from esc_cli.cli import app
-from esc_cli.networks import CATEGORIES, ONE_HOT_DIM, VAE, one_hot_view
+from esc_cli.pretrain import vae as vae_stage
+from esc_cli.pretrain.networks import CATEGORIES, ONE_HOT_DIM, VAE, one_hot_view
 
 TINY = vae_stage.VAEConfig(latent_dim=8, hidden=64, steps=40, batch_size=64,
                            eval_per_domain=100)

@@ -10,12 +10,12 @@ import torch
 from test_protocol import fixed_batch  # noqa: E402 (one hand-built batch for both)
 from typer.testing import CliRunner
 
-from esc_cli import agents
-from esc_cli import finetune as ft
-from esc_cli.bonus import CountBonus
 from esc_cli.cli import app
-from esc_cli.hyper import annealed, make_hyper
-from esc_cli.networks import torch_threads
+from esc_cli.downstream import agents
+from esc_cli.downstream import finetune as ft
+from esc_cli.downstream.bonus import CountBonus
+from esc_cli.downstream.hyper import annealed, make_hyper
+from esc_cli.pretrain.networks import torch_threads
 
 FAST = {"learning_starts": 50, "target_network_frequency": 100, "batch_size": 8,
         "hidden": (16, 16)}
@@ -220,7 +220,7 @@ def test_negative_T_on_dqn_embodied_is_refused(tiny_set, tmp_path):
 
 
 def test_variants_are_labelled_ours(tiny_set, tmp_path):
-    from esc_cli.report import is_ours, load_runs
+    from esc_cli.analysis.report import is_ours, load_runs
 
     mix, _ = ft.finetune(small("dqn-embodied", 1, hyper={"q_target_mix": 0.5,
                                                          "q_target_mix_steps": 200}),

@@ -1,0 +1,3 @@
+"""Analysis: statistics, the paper's claims, run labels, eval's verdict rule, reports (`esc
+eval`) and `esc diagnose`. Imports the layers below.
+"""

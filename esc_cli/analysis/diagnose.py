@@ -1,0 +1,549 @@
+"""`esc diagnose`: can this set carry value for this task? Minutes, before hours of runs.
+
+A set helps Algorithm 2 only if its prototypes group (x, a) pairs of similar task value:
+V_proj can be no sharper than the grouping Pi imposes, and Q's target passes through V_proj.
+Everything here is measured on the task's own transitions under a uniform random policy,
+kept as one fixed replay (``replay_episodes`` episodes):
+
+- **coverage**: distinct pairs and views, prototypes hit, pairs per prototype, and the
+  median distance ||psi(x, a) - Pi(x, a)|| on the task against the same on held-out samples
+  of the set's own dataset (the out-of-distribution gap);
+- **value alignment**: a reference Q from tabular Q-learning over states, iterated to
+  convergence on the replay; each transition's value is its one-step target under it,
+  r + gamma * max_a' Q*(x', a'), whose mean over a pair's transitions is Q*(x, a).
+  ``value_r2_prototype`` / ``value_r2_pair`` is the share of that value's variance over the
+  replay explained by grouping transitions by prototype / by pair (between-group variance
+  over total, one-way ANOVA's eta squared);
+- **offline Algorithm 2**: Q a table over states, V_proj a table over groups, iterated with
+  exactly Algorithm 2's two targets (:mod:`esc_cli.downstream.agents`, both from the previous
+  iteration's tables) on the replay, then greedy success on ``episodes`` fresh episodes;
+  beside three controls on the same replay and episodes: tabular Q-learning alone, V_proj
+  over random groups (as many as prototypes hit), and V_proj over one group per pair.
+
+A *state* is the view with its text; on the built-in tasks the text is read from the view,
+so states are views. Pi uses the view alone, as in finetune, computed by the same
+:class:`~esc_cli.downstream.tables.ViewTable` feature in the same blocks, so Pi here is
+finetune's Pi.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from esc_cli.base.artifacts import Artifact, ArtifactWriter, EscError, input_paths, open_artifact
+from esc_cli.base.console import progress
+from esc_cli.downstream.agents import dqn_target, embodied_q_target, embodied_v_target, shaping_term
+from esc_cli.downstream.tables import ViewTable, sf_projector
+from esc_cli.downstream.tasks import TaskEnv, TaskSpec, resolve_task
+from esc_cli.pretrain.domains import N_ACTIONS
+from esc_cli.pretrain.networks import torch_threads
+
+RESULT_FILE = "diagnosis.json"
+REPORT_FILE = "diagnosis.md"
+POLICIES = ("embodied", "q", "random_groups", "identity")  # offline_success_<name>
+# shaping from the set (a variant of ours), offline: tabular Q-iteration from zero for a few
+# sweeps, plain or shaped by a potential (the set's V_proj, or the oracle's), then greedy
+# success: how much sooner a potential points the greedy policy the right way. At
+# convergence shaping changes no greedy action (Ng et al. 1999), so only early sweeps differ.
+SHAPING_SWEEPS = (5, 20)
+SHAPING_POLICIES = ("q", "shaping", "oracle_shaping")  # offline_success_<name>_k<sweeps>
+
+
+@dataclass(frozen=True)
+class DiagnoseConfig:
+    task: str
+    episodes: int = 400  # fresh greedy episodes per offline policy
+    replay_episodes: int = 2000  # uniform-random episodes of the fixed replay
+    seed: int = 0
+    room_size: int | None = None
+    boxes: int | None = None
+    max_episode_steps: int | None = None
+    gamma: float = 0.99  # the downstream discount (finetune's default)
+    # sweeps of the tabular iterations at most: tabular Q-learning converges in ~100 on
+    # put-near; Algorithm 2 over coarse groups can settle into an oscillation of greedy
+    # actions instead (measured: the same amplitude from sweep ~300 to 1,500), so it stops
+    # here and the manifest says it did not converge
+    max_iterations: int = 500
+    q_max_iterations: int = 20_000  # tabular Q-learning is a gamma-contraction: it converges
+    tol: float = 1e-5  # stop when no table entry moves by more than this
+    pretrain_samples: int = 20_000  # held-out dataset samples for distance_median_pretrain
+
+    def validate(self) -> None:
+        for name in ("episodes", "replay_episodes", "max_iterations", "q_max_iterations",
+                     "pretrain_samples"):
+            if getattr(self, name) < 1:
+                raise EscError(f"--{name.replace('_', '-')} {getattr(self, name)}: must be at "
+                               "least 1")
+        if self.seed < 0:
+            raise EscError(f"--seed {self.seed}: must be 0 or more")
+        if not 0 <= self.gamma < 1:
+            raise EscError(f"--gamma {self.gamma}: must be in [0, 1)")
+        if not self.tol > 0:
+            raise EscError(f"--tol {self.tol}: must be positive")
+
+
+def seed_rng(seed: int, stream: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, 91, stream]))
+
+
+def episode_seed(seed: int, stream: int, episode: int) -> int:
+    return int(np.random.SeedSequence([seed, 91, stream, episode]).generate_state(1)[0])
+
+
+# -- the fixed replay ------------------------------------------------------------------------
+@dataclass
+class Replay:
+    """The random-policy transitions as state ids, with the tables behind them."""
+
+    state: np.ndarray  # (T,) int64: x's state
+    action: np.ndarray  # (T,) int64
+    reward: np.ndarray  # (T,) float64
+    next_state: np.ndarray  # (T,) int64
+    terminated: np.ndarray  # (T,) float64: 1 where the episode ended by the task (no bootstrap)
+    state_view: np.ndarray  # (S,) int64: each state's row in ``views``
+    state_index: dict  # (view row, text) -> state id
+    views: ViewTable  # distinct views with psi (V, 6, d) and Pi (V, 6) per view
+    episodes: int
+    successes: int  # episodes the uniform-random policy ended with the task's success
+
+    @property
+    def n_states(self) -> int:
+        return len(self.state_view)
+
+    def pair(self) -> np.ndarray:
+        """(T,) the transitions' pair ids, state * 6 + action."""
+        return self.state * N_ACTIONS + self.action
+
+
+def collect_replay(spec: TaskSpec, episodes: int, seed: int, views: ViewTable,
+                   on_episode=None) -> Replay:
+    """Uniform-random episodes of the task; each reset has a seed of its own."""
+    env = TaskEnv(spec)
+    rng = seed_rng(seed, 1)
+    obs, next_obs, texts, next_texts = [], [], [], []
+    actions, rewards, terminals = [], [], []
+    successes = 0
+    for episode in range(episodes):
+        view, text = env.reset(seed=episode_seed(seed, 2, episode))
+        done = False
+        while not done:
+            action = int(rng.integers(N_ACTIONS))
+            view2, text2, reward, term, trunc, info = env.step(action)
+            successes += bool(info["success"])
+            obs.append(view)
+            texts.append(text)
+            actions.append(action)
+            rewards.append(reward)
+            terminals.append(term)
+            next_obs.append(view2)
+            next_texts.append(text2)
+            view, text, done = view2, text2, term or trunc
+        if on_episode:
+            on_episode()
+    t = len(actions)
+    rows = views.ids(np.stack(obs + next_obs))  # (2T,): all new views featurised in blocks
+    text_names = {s: i for i, s in enumerate(dict.fromkeys(texts + next_texts))}
+    text_ids = np.array([text_names[s] for s in texts + next_texts], dtype=np.int64)
+    keys = rows * len(text_names) + text_ids  # (2T,) one number per (view, text)
+    distinct, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    all_texts = texts + next_texts
+    index = {(int(rows[i]), all_texts[i]): s for s, i in enumerate(first)}
+    return Replay(state=inverse[:t], action=np.array(actions, np.int64),
+                  reward=np.array(rewards, np.float64), next_state=inverse[t:],
+                  terminated=np.array(terminals, np.float64), state_view=rows[first],
+                  state_index=index, views=views, episodes=episodes, successes=successes)
+
+
+# -- tabular iterations --------------------------------------------------------------------
+def scatter_mean(groups: torch.Tensor, values: torch.Tensor, counts: torch.Tensor,
+                 previous: torch.Tensor) -> torch.Tensor:
+    """Mean of ``values`` (T,) per group id ``groups`` (T,); groups without a value keep
+    ``previous`` (their initial 0)."""
+    sums = torch.zeros_like(previous).index_add_(0, groups, values)
+    return torch.where(counts > 0, sums / counts.clamp_min(1), previous)
+
+
+@dataclass
+class Solved:
+    q: torch.Tensor  # (S, 6) float64
+    iterations: int
+    converged: bool
+    last_change: float  # the largest change of a table entry in the last sweep
+    v: torch.Tensor | None = None  # (G,) float64, Algorithm 2's V_proj table
+
+
+class Tabular:
+    """The replay as torch tensors, and the two tabular solvers on it."""
+
+    def __init__(self, replay: Replay, gamma: float, max_iterations: int, tol: float,
+                 q_max_iterations: int | None = None):
+        self.s, self.a = torch.from_numpy(replay.state), torch.from_numpy(replay.action)
+        self.r, self.term = torch.from_numpy(replay.reward), torch.from_numpy(replay.terminated)
+        self.s2 = torch.from_numpy(replay.next_state)
+        self.pair = torch.from_numpy(replay.pair())  # (T,)
+        self.n_pairs = replay.n_states * N_ACTIONS
+        self.pair_counts = torch.bincount(self.pair, minlength=self.n_pairs).double()
+        self.n_states, self.gamma = replay.n_states, gamma
+        self.max_iterations, self.tol = max_iterations, tol
+        self.q_max_iterations = q_max_iterations or max_iterations
+
+    def q_learning(self) -> Solved:
+        """Tabular Q-learning to its fixed point on the replay: each sweep sets every seen
+        Q(x, a) to the mean over its transitions of r + gamma * max_a' Q(x', a')."""
+        q = torch.zeros(self.n_pairs, dtype=torch.float64)
+        for iteration in range(1, self.q_max_iterations + 1):  # noqa: B007 (kept after)
+            y = dqn_target(self.r, self.term, q.view(-1, N_ACTIONS)[self.s2], self.gamma)
+            new = scatter_mean(self.pair, y, self.pair_counts, q)
+            delta, q = float((new - q).abs().max()), new
+            if delta <= self.tol:
+                break
+        return Solved(q.view(-1, N_ACTIONS), iteration, delta <= self.tol, delta)
+
+    def algorithm2(self, groups: torch.Tensor, n_groups: int) -> Solved:
+        """Algorithm 2 with tables: Q over (x, a), V_proj over groups (S, 6) of every state's
+        6 pairs. Each sweep computes both targets from the previous sweep's tables,
+        y = r + gamma * V(g(x', argmax Q(x'))) and y_proj = r + gamma * max Q(x'), then sets
+        Q(x, a) to the mean of y over its transitions, V(g) to the mean of y_proj over the
+        transitions whose (x, a) is in g."""
+        q = torch.zeros(self.n_pairs, dtype=torch.float64)
+        v = torch.zeros(n_groups, dtype=torch.float64)
+        taken = groups.reshape(-1)[self.pair]  # (T,): the group of each transition's (x, a)
+        group_counts = torch.bincount(taken, minlength=n_groups).double()
+        next_groups = groups[self.s2]  # (T, 6): g(x', a') for every a'
+        for iteration in range(1, self.max_iterations + 1):  # noqa: B007 (kept after)
+            q_next = q.view(-1, N_ACTIONS)[self.s2]  # (T, 6)
+            y = embodied_q_target(self.r, self.term, q_next, next_groups, v.__getitem__,
+                                  self.gamma)
+            y_proj = embodied_v_target(self.r, self.term, q_next, self.gamma)
+            new_q = scatter_mean(self.pair, y, self.pair_counts, q)
+            new_v = scatter_mean(taken, y_proj, group_counts, v)
+            delta = max(float((new_q - q).abs().max()), float((new_v - v).abs().max()))
+            q, v = new_q, new_v
+            if delta <= self.tol:
+                break
+        return Solved(q.view(-1, N_ACTIONS), iteration, delta <= self.tol, delta, v)
+
+    def shaped_sweeps(self, sweeps: int, potential: torch.Tensor | None) -> torch.Tensor:
+        """Q (S, 6) after ``sweeps`` sweeps of tabular Q-iteration from zero, with each
+        target shaped by F = gamma Phi(x') - Phi(x) for a state ``potential`` Phi (S,)
+        (Phi(x') = 0 at a termination; None: unshaped)."""
+        q = torch.zeros(self.n_pairs, dtype=torch.float64)
+        for _ in range(sweeps):
+            y = dqn_target(self.r, self.term, q.view(-1, N_ACTIONS)[self.s2], self.gamma)
+            if potential is not None:
+                y = y + shaping_term(self.term, potential[self.s], potential[self.s2],
+                                     self.gamma)
+            q = scatter_mean(self.pair, y, self.pair_counts, q)
+        return q.view(-1, N_ACTIONS)
+
+    def transition_values(self, q: torch.Tensor) -> torch.Tensor:
+        """(T,) each transition's one-step value under ``q``: r + gamma * max_a' q(x', a')."""
+        return dqn_target(self.r, self.term, q[self.s2], self.gamma)
+
+
+def potentials(groups: torch.Tensor, group_values: torch.Tensor) -> torch.Tensor:
+    """Phi(x) = max_a value(g(x, a)) (S,) from each state's 6 groups (S, 6)."""
+    return group_values[groups].max(dim=1).values
+
+
+def oracle_group_values(tab: Tabular, reference: Solved, groups: torch.Tensor,
+                        n_groups: int) -> torch.Tensor:
+    """The ceiling of a potential over the set: each group's mean of Q*(x, a) over the
+    transitions whose (x, a) it holds (the best a table over prototypes can know)."""
+    taken = groups.reshape(-1)[tab.pair]  # (T,)
+    counts = torch.bincount(taken, minlength=n_groups).double()
+    q_taken = reference.q.reshape(-1)[tab.pair]  # (T,) Q*(x, a)
+    return scatter_mean(taken, q_taken, counts, torch.zeros(n_groups, dtype=torch.float64))
+
+
+def shaping_offline(spec: TaskSpec, tab: Tabular, replay: Replay, reference: Solved,
+                    embodied: Solved, groups: torch.Tensor, config) -> dict:
+    """Greedy success after ``SHAPING_SWEEPS`` sweeps: unshaped, shaped by the set's V_proj
+    (offline Algorithm 2's table), and shaped by the oracle potential over the same set."""
+    n_groups = len(embodied.v)
+    phis = {"q": None, "shaping": potentials(groups, embodied.v),
+            "oracle_shaping": potentials(groups, oracle_group_values(tab, reference, groups,
+                                                                     n_groups))}
+    out = {}
+    for sweeps in SHAPING_SWEEPS:
+        for name, phi in phis.items():
+            q = tab.shaped_sweeps(sweeps, phi)
+            out[f"offline_success_{name}_k{sweeps}"] = round(greedy_success(
+                spec, q, replay, config.episodes, config.seed), 6)
+    return out
+
+
+def explained_share(values: torch.Tensor, groups: torch.Tensor) -> float:
+    """Between-group share of the variance of ``values`` (T,) grouped by ``groups`` (T,):
+    1 - sum (v - group mean)^2 / sum (v - mean)^2; 0 if the values do not vary."""
+    total = float(((values - values.mean()) ** 2).sum())
+    if total == 0.0:
+        return 0.0
+    _, g = torch.unique(groups, return_inverse=True)
+    counts = torch.bincount(g).double()
+    means = torch.zeros(len(counts), dtype=torch.float64).index_add_(0, g, values) / counts
+    within = float(((values - means[g]) ** 2).sum())
+    return max(0.0, 1.0 - within / total)
+
+
+# -- greedy evaluation -------------------------------------------------------------------
+def greedy_success(spec: TaskSpec, q: torch.Tensor, replay: Replay, episodes: int,
+                   seed: int) -> float:
+    """Success rate of the greedy policy of a tabular ``q`` (S, 6) on ``episodes`` fresh
+    episodes (their own reset seeds). A state the replay never saw has Q = 0 for every
+    action; ties are broken uniformly at random from one seeded stream, the same for every
+    policy, so two equal tables act alike."""
+    env = TaskEnv(spec)
+    rng = seed_rng(seed, 3)
+    q = q.numpy()
+    zeros = np.zeros(N_ACTIONS)
+    index, view_rows = replay.state_index, replay.views.index
+    successes = 0
+    for episode in range(episodes):
+        view, text = env.reset(seed=episode_seed(seed, 4, episode))
+        done, success = False, False
+        while not done:
+            row = view_rows.get(view.tobytes())
+            state = index.get((row, text)) if row is not None else None
+            values = q[state] if state is not None else zeros
+            best = np.flatnonzero(values == values.max())
+            action = int(best[int(rng.random() * len(best))])
+            view, text, _, term, trunc, info = env.step(action)
+            done, success = term or trunc, bool(info["success"])
+        successes += success
+    return successes / episodes
+
+
+# -- coverage ------------------------------------------------------------------------------
+def pretrain_distance(set_art: Artifact, sf_net, projection, samples: int) -> float | None:
+    """Median ||psi(x, a) - Pi(x, a)|| over the distinct pairs of up to ``samples`` samples
+    held out from the sf's training (its --holdout rows, spread over every domain), or None
+    when the set's dataset is not found."""
+    from esc_cli.base.data import open_dataset
+    from esc_cli.pretrain.embodied_set import distinct
+    from esc_cli.pretrain.vae import dataset_layout, eval_ranges, read_ranges
+
+    sf_art = set_art.input_artifact("sf")
+    ref = sf_art.inputs.get("dataset")
+    if ref is None or not input_paths(sf_art.path, ref):
+        return None  # the dataset is elsewhere: the gap is not measured (a damaged one is refused)
+    dataset = sf_art.input_artifact("dataset")
+    n_domains, _, _, heldout = dataset_layout(dataset, float(sf_art.config["holdout"]))
+    per_domain = -(-samples // n_domains)
+    held = read_ranges(open_dataset(dataset), eval_ranges(heldout, per_domain),
+                       ("obs", "action"))
+    _, obs, action, _ = distinct(held)
+    with torch.no_grad():
+        psi = sf_net.psi(torch.from_numpy(obs), torch.from_numpy(action).long())  # (U, d)
+        _, sq_dist = projection.nearest_index(psi)
+    return float(sq_dist.sqrt().median())
+
+
+def coverage(replay: Replay, prototypes: torch.Tensor) -> dict:
+    """Coverage of the set by the replay's distinct pairs."""
+    pair = np.unique(replay.pair())  # distinct (state, action) pairs taken
+    state, action = pair // N_ACTIONS, pair % N_ACTIONS
+    view_rows = replay.state_view[state]
+    protos = replay.views.values["protos"][view_rows, action].numpy()  # (P,) Pi(x, a)
+    psi = replay.views.values["psi"][view_rows, action]  # (P, d)
+    distance = (psi - prototypes[protos]).norm(dim=1)  # (P,)
+    per_proto = np.bincount(protos)
+    per_proto = per_proto[per_proto > 0]
+    return {
+        "pairs": int(len(pair)),
+        "views": int(len(np.unique(replay.state_view[replay.state]))),
+        "transitions": int(len(replay.state)),
+        "prototypes_hit": int(len(per_proto)),
+        "k": int(len(prototypes)),
+        "pairs_per_prototype_median": float(np.median(per_proto)),
+        "pairs_per_prototype_max": int(per_proto.max()),
+        "distance_median_task": float(distance.median()),
+    }
+
+
+# -- the verdict ---------------------------------------------------------------------------
+def differs(p1: float, p2: float, n: int) -> bool:
+    """Two success rates over n episodes each differ at 95 % (two-proportion z-test)."""
+    pooled = (p1 + p2) / 2
+    se = (pooled * (1 - pooled) * 2 / n) ** 0.5
+    return abs(p1 - p2) > 1.96 * se if se > 0 else p1 != p2
+
+
+def verdict(m: dict, episodes: int) -> str:
+    """One plain sentence: can this set carry value for this task, against the controls."""
+    emb, rnd = m["offline_success_embodied"], m["offline_success_random_groups"]
+    ident, q = m["offline_success_identity"], m["offline_success_q"]
+    top = max(ident, q)
+    if not differs(top, rnd, episodes) and not differs(top, emb, episodes):
+        return (f"The test cannot tell: on this replay even one group per pair ({ident:.2f}) "
+                f"and tabular Q ({q:.2f}) do no better than random groups ({rnd:.2f}); "
+                "collect more --replay-episodes.")
+    above_random = emb > rnd and differs(emb, rnd, episodes)
+    below_top = emb < top and differs(emb, top, episodes)
+    if above_random and not below_top:
+        return (f"This set can carry value for this task: offline Algorithm 2 on it reaches "
+                f"{emb:.2f}, as well as one group per pair ({ident:.2f}) and tabular Q "
+                f"({q:.2f}), and above random groups ({rnd:.2f}).")
+    if above_random:
+        return (f"This set carries some value for this task: offline Algorithm 2 on it "
+                f"reaches {emb:.2f}, above random groups ({rnd:.2f}) but below one group "
+                f"per pair ({ident:.2f}) and tabular Q ({q:.2f}).")
+    return (f"This set cannot carry value for this task: offline Algorithm 2 on it reaches "
+            f"{emb:.2f}, no better than random groups of the same number ({rnd:.2f}), "
+            f"against {ident:.2f} with one group per pair and {q:.2f} for tabular Q.")
+
+
+MD_ROWS = (
+    ("pairs", "distinct (x, a) pairs in the replay"),
+    ("prototypes_hit", "prototypes hit (of k)"),
+    ("pairs_per_prototype_median", "pairs per prototype, median"),
+    ("pairs_per_prototype_max", "pairs per prototype, max"),
+    ("distance_median_task", "median ||psi - Pi|| on the task"),
+    ("distance_median_pretrain", "median ||psi - Pi|| on held-out pre-training samples"),
+    ("value_r2_prototype", "value variance explained by prototype"),
+    ("value_r2_pair", "value variance explained by (x, a)"),
+    ("offline_success_embodied", "offline Algorithm 2 on this set"),
+    ("offline_success_q", "tabular Q-learning (no V_proj)"),
+    ("offline_success_random_groups", "V_proj over random groups"),
+    ("offline_success_identity", "V_proj over one group per pair"),
+    ("random_policy_success", "the uniform-random policy (the replay's episodes)"),
+    *((f"offline_success_{name}_k{k}", f"{label}, {k} sweeps")
+      for k in SHAPING_SWEEPS for name, label in (
+          ("q", "tabular Q-iteration, unshaped"),
+          ("shaping", "shaped by the set's V_proj (ours)"),
+          ("oracle_shaping", "shaped by the oracle potential over the set (ceiling)"))),
+)
+
+
+def markdown(result: dict) -> str:
+    m, c = result["metrics"], result["config"]
+    lines = [f"# Diagnosis: set {result['set_id'][:12]} on {c['task']}", "",
+             f"{m['transitions']:,} random-policy transitions ({c['replay_episodes']} episodes) "
+             f"as a fixed replay; greedy success over {c['episodes']} fresh episodes.", "",
+             "| metric | value |", "|---|---:|"]
+    for key, label in MD_ROWS:
+        if key not in m:  # a diagnosis made before the row existed
+            continue
+        value = m[key]
+        if key == "prototypes_hit":
+            text = f"{value:,} of {m['k']:,}"
+        elif value is None:
+            text = "n/a (dataset not found)"
+        elif isinstance(value, float):
+            text = f"{value:.3f}"
+        else:
+            text = f"{value:,}"
+        lines.append(f"| {label} (`{key}`) | {text} |")
+    return "\n".join([*lines, "", result["verdict"], ""])
+
+
+# -- the stage -----------------------------------------------------------------------------
+def read_report(artifact: Artifact) -> str:
+    return (artifact.path / REPORT_FILE).read_text()
+
+
+def open_inputs(set_path: Path) -> tuple[Artifact, Artifact, Artifact]:
+    """The set and, through its lineage, its sf and vae (EscError if one is missing)."""
+    set_art = open_artifact(set_path, kind="set")
+    sf_art = set_art.input_artifact("sf")
+    vae_art = set_art.input_artifact("vae") if "vae" in set_art.inputs else \
+        sf_art.input_artifact("vae")
+    return set_art, sf_art, vae_art
+
+
+def diagnose(config: DiagnoseConfig, set_path: Path, out: Path | None = None,
+             force: bool = False, quiet: bool = False, threads: int = 1
+             ) -> tuple[Artifact, bool]:
+    """Run the stage; returns the diagnosis artifact and whether it already existed."""
+    config.validate()
+    spec = resolve_task(config.task, config.room_size, config.boxes, config.max_episode_steps)
+    set_art, sf_art, vae_art = open_inputs(Path(set_path))
+    resolved = {**asdict(config), "task_params": spec.params()}
+    writer = ArtifactWriter("diagnosis", resolved, out=out, force=force,
+                            inputs={"set": set_art, "sf": sf_art, "vae": vae_art},
+                            runtime={"threads": threads})
+    if (existing := writer.existing()) is not None:
+        return existing, True
+    with torch_threads(threads):
+        result = _diagnose(config, spec, set_art, sf_art, quiet)
+    writer.metrics = result["metrics"]
+    partial = writer.begin()
+    (partial / RESULT_FILE).write_text(json.dumps(result, indent=2) + "\n")
+    (partial / REPORT_FILE).write_text(markdown(result))
+    writer.extra = {"verdict": result["verdict"]}
+    return writer.commit(), False
+
+
+def _diagnose(config: DiagnoseConfig, spec: TaskSpec, set_art: Artifact, sf_art: Artifact,
+              quiet: bool) -> dict:
+    from esc_cli.pretrain.embodied_set import load_set
+    from esc_cli.pretrain.projection import Projection
+    from esc_cli.pretrain.sf import load_sf
+
+    prototypes, _ = load_set(set_art)
+    sf_net = load_sf(sf_art, "cpu").eval()
+    projection = Projection(prototypes.float())
+    views = ViewTable({"psi": sf_net, "protos": sf_projector(sf_net, projection)})
+    seconds = {}
+    t0 = time.perf_counter()
+    with progress(quiet) as bar:
+        task = bar.add_task("random replay", total=config.replay_episodes, status="")
+        replay = collect_replay(spec, config.replay_episodes, config.seed, views,
+                                on_episode=lambda: bar.advance(task))
+        seconds["replay"] = time.perf_counter() - t0
+        bar.update(task, status=f"{len(replay.state):,} transitions, {len(views):,} views")
+        metrics = coverage(replay, projection.prototypes)
+        metrics["random_policy_success"] = replay.successes / replay.episodes
+        metrics["distance_median_pretrain"] = pretrain_distance(
+            set_art, sf_net, projection, config.pretrain_samples)
+        seconds["coverage"] = time.perf_counter() - t0 - seconds["replay"]
+
+        tab = Tabular(replay, config.gamma, config.max_iterations, config.tol,
+                      config.q_max_iterations)
+        solve = bar.add_task("tabular solvers", total=4, status="q-learning")
+        reference = tab.q_learning()
+        values = tab.transition_values(reference.q)  # (T,)
+        proto_groups = views.values["protos"][torch.from_numpy(replay.state_view)]  # (S, 6)
+        taken_proto = proto_groups.reshape(-1)[tab.pair]
+        metrics["value_r2_prototype"] = explained_share(values, taken_proto)
+        metrics["value_r2_pair"] = explained_share(values, tab.pair)
+        gen = torch.Generator().manual_seed(int(episode_seed(config.seed, 5, 0)))
+        n_random = metrics["prototypes_hit"]
+        groupings = {
+            "embodied": (proto_groups, len(prototypes)),
+            "random_groups": (torch.randint(0, n_random, proto_groups.shape, generator=gen),
+                              n_random),
+            "identity": (torch.arange(tab.n_pairs).view(-1, N_ACTIONS), tab.n_pairs),
+        }
+        solved = {"q": reference}
+        for name, (groups, n_groups) in groupings.items():
+            bar.update(solve, advance=1, status=name)
+            solved[name] = tab.algorithm2(groups, n_groups)
+        bar.update(solve, advance=1, status="done")
+        seconds["solve"] = time.perf_counter() - t0 - seconds["replay"] - seconds["coverage"]
+        evaluate = bar.add_task("greedy episodes", total=len(POLICIES), status="")
+        for name in POLICIES:
+            bar.update(evaluate, status=name)
+            metrics[f"offline_success_{name}"] = greedy_success(
+                spec, solved[name].q, replay, config.episodes, config.seed)
+            bar.advance(evaluate)
+        metrics |= shaping_offline(spec, tab, replay, reference, solved["embodied"],
+                                   proto_groups, config)
+    seconds["evaluate"] = time.perf_counter() - t0 - sum(seconds.values())
+    metrics = {k: round(v, 6) if isinstance(v, float) else v for k, v in metrics.items()}
+    metrics["iterations"] = {name: s.iterations for name, s in solved.items()}
+    metrics["converged"] = {name: s.converged for name, s in solved.items()}
+    metrics["last_change"] = {name: round(s.last_change, 6) for name, s in solved.items()}
+    metrics["seconds"] = {k: round(v, 3) for k, v in seconds.items()}
+    metrics["seconds_total"] = round(time.perf_counter() - t0, 3)
+    result = {"set_id": set_art.id, "config": {**asdict(config), "task_params": spec.params()},
+              "metrics": metrics}
+    result["verdict"] = verdict(metrics, config.episodes)
+    return result

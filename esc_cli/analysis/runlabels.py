@@ -1,0 +1,91 @@
+"""What a report calls each run: its method, plus the options of ours and of the protocol it
+sets away from their defaults (``dqn-embodied[v_input=psi]``), and the order of a table.
+
+The names every report stage shares live here too: the method compared (``METHOD``), the
+baseline whose standing against ``random`` decides "on the floor" (``BASELINE``)."""
+
+from __future__ import annotations
+
+from esc_cli.analysis import stats
+from esc_cli.base.artifacts import Artifact
+from esc_cli.downstream.hyper import VARIANT_FIELDS, EmbodiedHyper
+
+METHOD = "dqn-embodied"  # the method the sentences compare against each baseline
+METHOD_ORDER = ["dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text", "random"]  # table order
+RANDOM = "random"  # the uniform policy: each method is judged against it (vs_random)
+BASELINE = "dqn"  # a task is "on the floor" when this method is not ahead of random
+CONFIDENCE = stats.CONFIDENCE  # two-sided bootstrap intervals
+# Hyperparameters of our ablations, with their defaults (Algorithm 2): a run that sets one
+# away from its default is labelled apart from the method itself.
+ABLATIONS = {name: getattr(EmbodiedHyper(), name) for name in ("v_input", "q_target_mix")}
+# The protocol's DQN options (esc_cli.downstream.protocol), with their defaults: a run that
+# sets one away from its default is labelled with it too, unless every run of the report sets
+# it alike (the report's shared protocol, written once in its summary instead of in every
+# label).
+PROTOCOL_OPTIONS = {name: getattr(EmbodiedHyper(), name) for name in (
+    "n_step", "double", "loss", "max_grad_norm", "obs_encoding", "learning_starts")}
+# The variants of ours (issue 23), labelled like the ablations and marked "ours" in reports.
+VARIANTS = {name: getattr(EmbodiedHyper(), name) for name in VARIANT_FIELDS}
+OURS = (*ABLATIONS, *VARIANTS)
+# Run config keys that define the task: runs must agree on every one of them that is present
+# (the task's name, or its resolved spec as a dict, and the task's size options).
+TASK_KEYS = ("task", "task_params", "size", "room_size", "boxes", "max_steps",
+             "max_episode_steps")
+
+
+
+def task_name(config: dict) -> str:
+    task = config["task"]
+    return task if isinstance(task, str) else str(task.get("name", task))
+
+
+def task_description(config: dict) -> str:
+    """The task's name and its size options as given in the run config, for messages."""
+    options = [f"{k}={config[k]}" for k in TASK_KEYS[1:] if k in config]
+    task = config["task"]
+    if isinstance(task, dict):
+        options = [f"{k}={v}" for k, v in sorted(task.items()) if k != "name"] + options
+    return " ".join([task_name(config), *options])
+
+
+def label_options(config: dict) -> list[str]:
+    """``name=value`` for each ablation and protocol option the run sets away from its
+    default, in a fixed order."""
+    hyper = config.get("hyper") or {}
+    options = ABLATIONS | VARIANTS | PROTOCOL_OPTIONS
+    return [f"{k}={_text(hyper[k])}" for k, default in options.items()
+            if k in hyper and hyper[k] != default]
+
+
+def is_ours(label: str) -> bool:
+    """A label of one of our ablations or variants (never the paper's method)."""
+    return any(f"{name}=" in label for name in OURS)
+
+
+def _text(value) -> str:
+    return str(value).lower() if isinstance(value, bool) else f"{value:g}" if isinstance(
+        value, float) else str(value)
+
+
+def run_label(config: dict, shared: frozenset = frozenset()) -> str:
+    """The run's group: its method, plus ``[name=value]`` for each option it sets away from
+    its default but ``shared`` (those every run of the report sets alike), for example
+    ``dqn-embodied[v_input=psi]``."""
+    changed = [o for o in label_options(config) if o not in shared]
+    return config["method"] + (f"[{','.join(changed)}]" if changed else "")
+
+
+def shared_options(runs: list[Artifact]) -> frozenset:
+    """The protocol options every learning run sets alike (random has none to set)."""
+    learners = [set(label_options(r.config)) for r in runs if r.config["method"] != RANDOM]
+    if not learners:
+        return frozenset()
+    common = set.intersection(*learners)
+    return frozenset(o for o in common if o.split("=", 1)[0] in PROTOCOL_OPTIONS)
+
+
+def method_sort_key(label: str) -> tuple[int, str]:
+    """Table order: METHOD_ORDER, each method's ablation variants right after it."""
+    method = label.split("[", 1)[0]
+    rank = METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER)
+    return rank, label

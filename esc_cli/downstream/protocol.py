@@ -1,0 +1,61 @@
+"""Named protocols (``--protocol NAME``): how a comparison is scored and how DQN learns.
+
+A protocol is the evaluation epsilon(s) and the field's DQN options (n-step returns, Double
+DQN, loss and gradient clipping, observation encoding, learning starts), applied to every
+method alike. ``--protocol NAME`` expands to those values; the run records the expanded
+values in its config (so its id follows the values, never the name) and the name in its
+manifest's ``runtime``. An option given explicitly (``--hp``, ``--eval-epsilon``) wins over
+the protocol's value. ``random`` takes only the evaluation part (it has no network).
+
+``paper`` is DESIGN.md's first protocol: greedy, one-step, MSE, raw views.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from esc_cli.base.artifacts import EscError
+
+
+@dataclass(frozen=True)
+class Protocol:
+    name: str
+    eval_epsilon: tuple[float, ...]
+    hyper: dict = field(default_factory=dict)  # --hp values every learning method takes
+    why: str = ""
+
+
+PAPER_HYPER = {"n_step": 1, "double": False, "loss": "mse", "max_grad_norm": 0.0,
+               "obs_encoding": "raw", "learning_starts": 1000}
+PROTOCOLS = {
+    "paper": Protocol("paper", (0.0,), PAPER_HYPER,
+                      "DESIGN.md's first protocol: greedy evaluation, 1-step MSE on raw views"),
+}
+
+
+def get_protocol(name: str) -> Protocol:
+    if name not in PROTOCOLS:
+        raise EscError(f"--protocol {name}: unknown; known protocols: {', '.join(PROTOCOLS)}")
+    return PROTOCOLS[name]
+
+
+def expand(name: str | None, method: str, eval_epsilon: tuple[float, ...] | None,
+           overrides: dict) -> tuple[tuple[float, ...], dict]:
+    """The evaluation epsilons and ``--hp`` overrides a run gets: the protocol's values,
+    under what was given explicitly. Without a protocol: the given values (greedy if none)."""
+    if name is None:
+        return eval_epsilon if eval_epsilon is not None else (0.0,), dict(overrides)
+    protocol = get_protocol(name)
+    hyper = {} if method == "random" else dict(protocol.hyper)
+    return (eval_epsilon if eval_epsilon is not None else protocol.eval_epsilon,
+            {**hyper, **overrides})
+
+
+def parse_epsilons(text: str) -> tuple[float, ...]:
+    """``--eval-epsilon 0,0.05`` -> (0.0, 0.05); one clear EscError for anything else."""
+    try:
+        values = tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise EscError(f"--eval-epsilon {text}: expected a probability, or several separated "
+                       "by commas (0,0.05)") from None
+    return values

@@ -1,0 +1,2 @@
+"""Interop: Minari datasets in and out. Imports the base and pre-training.
+"""

@@ -1,0 +1,345 @@
+"""The study file: one comparison (tasks × arms × seeds, one set, one protocol) in TOML.
+
+    name = "paper-verdict"
+    set = "../pretrained/paper/set"   # relative to the file
+    dir = "../docs/verdict"           # kept runs and reports (default: <name>/ beside the file)
+    seeds = 16
+    steps = 150000
+    eval_every = 10000
+    eval_episodes = 20
+
+    [tasks.put-near]
+    room_size = 6
+    boxes = 1
+
+    [tasks.goal]
+
+    [arms.dqn]
+    method = "dqn"
+
+    [arms.mix]
+    method = "dqn-embodied"
+    hp = { q_target_mix = 0.5 }
+    tasks = ["put-near"]              # the tasks this arm runs on (default: every task)
+
+Keys (anything else is refused, named):
+
+- top level: ``name``, ``set``, ``dir``, ``runs`` and ``reports`` (where under ``dir`` a
+  kept run and a task's report go: ``runs/{task}/{arm}`` and ``{task}`` by default),
+  ``tasks``, ``arms``, and the run options;
+- the run options, at the top level, in a task or in an arm (an arm's win over its task's,
+  a task's over the top level's; ``hp`` tables merge the same way): ``seeds``, ``steps``,
+  ``eval_every``, ``eval_episodes``, ``eval_epsilon`` (a number or a list), ``seed``,
+  ``precision``, ``protocol`` (expanded as ``esc finetune --protocol`` does) and ``hp``
+  (``--hp`` overrides; ``random``, which has no network, takes only its own arm's); an
+  option left out takes ``esc finetune``'s default;
+- a task (``[tasks.NAME]``): ``id`` (a registered MiniGrid/BabyAI id; default NAME itself),
+  ``room_size``, ``boxes``, ``max_episode_steps``, and the run options;
+- an arm (``[arms.NAME]``): ``method`` (required), ``tasks``, and the run options.
+
+Each (task, arm) resolves to the :class:`~esc_cli.downstream.finetune.FinetuneConfig` that
+``esc finetune`` would build from the same options, and to its run id, read from the set's
+lineage without loading anything: the same file gives the same ids on any machine.
+
+A program may run a study on pieces of its own (``esc pipeline`` runs its scale's study,
+``studies/pipeline-<scale>.toml``, on the set it has just built): :func:`load_study`'s
+``set_path``, ``dir`` and ``tasks`` replace the file's ``set``, ``dir`` and ``[tasks]``
+(the paths relative to the working directory, not to the file), and are checked as the
+file's are. ``runs`` may leave out ``{task}`` in a study of one task.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import os
+import re
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from esc_cli.analysis.runlabels import run_label
+from esc_cli.base.artifacts import Artifact, EscError, artifact_id, open_artifact
+from esc_cli.downstream.finetune import NEEDS_SET, RANDOM, FinetuneConfig, run_config
+from esc_cli.downstream.hyper import make_hyper
+from esc_cli.downstream.protocol import expand
+from esc_cli.downstream.tasks import resolve_task
+
+WORK_ROOT = Path("artifacts") / "studies"  # full runs (with weights), while they run
+RUN_OPTIONS = {"seeds": int, "steps": int, "eval_every": int, "eval_episodes": int,
+               "eval_epsilon": "epsilons", "seed": int, "precision": str, "protocol": str,
+               "hp": dict}
+TASK_OPTIONS = {"id": str, "room_size": int, "boxes": int, "max_episode_steps": int}
+TOP_KEYS = {"name": str, "set": str, "dir": str, "runs": str, "reports": str, "tasks": dict,
+            "arms": dict, **RUN_OPTIONS}
+TASK_KEYS = {**TASK_OPTIONS, **RUN_OPTIONS}
+ARM_KEYS = {"method": str, "tasks": list, **RUN_OPTIONS}
+RUNS_TEMPLATE = "runs/{task}/{arm}"
+REPORTS_TEMPLATE = "{task}"
+NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")  # a name that is also a directory
+# finetune's messages name its command-line flags; in a study they are keys
+FLAGS = re.compile(r"--(hp|seeds|steps|eval-every|eval-episodes|eval-epsilon|seed|precision|"
+                   r"protocol|method|task|room-size|boxes|max-episode-steps)\b")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One run of the grid: a (task, arm) with its resolved config and id."""
+
+    task: str
+    arm: str
+    config: FinetuneConfig
+    run_config: dict  # the manifest config the id hashes
+    id: str
+    set_path: Path | None
+    kept: Path  # where the finished run is kept without its weights
+    work: Path  # where the full run trains (artifacts/studies/<name>/<task>/<arm>)
+
+    @property
+    def key(self) -> str:
+        return f"{self.task}/{self.arm}"
+
+
+@dataclass(frozen=True)
+class Study:
+    file: Path
+    name: str
+    dir: Path
+    tasks: tuple[str, ...]
+    arms: tuple[str, ...]
+    cells: tuple[Cell, ...]
+    reports: str  # template of a task's report directory under dir (or --out)
+
+    @property
+    def work(self) -> Path:
+        return WORK_ROOT / self.name
+
+    def report_dir(self, task: str, out: Path | None = None) -> Path:
+        return (out if out is not None else self.dir) / self.reports.format(task=task)
+
+    def select(self, only: list[str] | None) -> list[Cell]:
+        """The cells ``--only TASK/ARM ...`` picks (shell patterns allowed: goal/*)."""
+        if not only:
+            return list(self.cells)
+        picked = []
+        for pattern in only:
+            if "/" not in pattern:
+                raise EscError(f"--only {pattern}: expected TASK/ARM, e.g. "
+                               f"{self.cells[0].key}")
+            found = [c for c in self.cells if fnmatch.fnmatchcase(c.key, pattern)]
+            if not found:
+                raise EscError(f"--only {pattern}: no such run in {self.file}; its runs: "
+                               f"{', '.join(c.key for c in self.cells)}")
+            picked += [c for c in found if c not in picked]
+        return [c for c in self.cells if c in picked]  # the file's order
+
+
+def load_study(file: Path, set_path: Path | None = None, dir: Path | None = None,
+               tasks: dict | None = None) -> Study:
+    """Read and check a study file; every problem is one EscError naming the file and key.
+
+    ``set_path``, ``dir`` and ``tasks`` (a ``[tasks]`` table) replace the file's own."""
+    return _load(file, set_path, dir, tasks)
+
+
+def check_study(file: Path, dir: Path | None = None, tasks: dict | None = None) -> None:
+    """Every check of :func:`load_study` but the set's, for a study whose set is still to be
+    built (``esc pipeline`` checks its study before pre-training)."""
+    _load(file, None, dir, tasks, set_pending=True)
+
+
+def read_study(file: Path) -> dict:
+    """The study file's TOML as it is, unchecked (one EscError if it is not TOML)."""
+    file = Path(file)
+    if not file.is_file():
+        raise EscError(f"{file}: no such study file")
+    try:
+        return tomllib.loads(file.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise EscError(f"{file}: not valid TOML: {err}") from None
+    except UnicodeDecodeError:
+        raise EscError(f"{file}: not a text file; a study file is TOML") from None
+
+
+def _load(file: Path, set_path: Path | None, dir: Path | None, tasks_override: dict | None,
+          set_pending: bool = False) -> Study:
+    file = Path(file)
+    data = read_study(file)
+    if tasks_override is not None:
+        data["tasks"] = tasks_override
+
+    def fail(where: str, what: str) -> EscError:
+        return EscError(f"{file}: {where}: {what}")
+
+    _check_keys(data, TOP_KEYS, "the top level", fail)
+    for key in ("name", "tasks", "arms"):
+        if key not in data:
+            raise fail(key, "missing; a study needs a name, [tasks.NAME] and [arms.NAME]")
+    name = data["name"]
+    if not NAME.match(name):
+        raise fail("name", f"{name!r}: letters, digits, '.', '_' and '-' only (it names "
+                   "a directory)")
+    tasks, arms = data["tasks"], data["arms"]
+    for what, table, keys in (("tasks", tasks, TASK_KEYS), ("arms", arms, ARM_KEYS)):
+        if not table:
+            raise fail(what, f"empty; give at least one [{what}.NAME]")
+        for key, value in table.items():
+            if not NAME.match(key):
+                raise fail(f"{what}.{key}", "letters, digits, '.', '_' and '-' only (it "
+                           "names a directory)")
+            if not isinstance(value, dict):
+                raise fail(f"{what}.{key}", f"expected a table [{what}.{key}]")
+            _check_keys(value, keys, f"{what}.{key}", fail)
+    for arm, table in arms.items():
+        if "method" not in table:
+            raise fail(f"arms.{arm}", "has no method; give method = \"dqn\" (or "
+                       "dqn-embodied, er, dqn-vae, dqn-no-text, random)")
+        for task in table.get("tasks", []):
+            if not isinstance(task, str) or task not in tasks:
+                raise fail(f"arms.{arm}.tasks", f"{task!r}: not a task of this study; its "
+                           f"tasks: {', '.join(tasks)}")
+
+    root = file.parent
+    study_dir = (Path(dir) if dir is not None
+                 else Path(os.path.normpath(root / data.get("dir", name))))
+    runs, reports = data.get("runs", RUNS_TEMPLATE), data.get("reports", REPORTS_TEMPLATE)
+    # a study of one task may lay its runs out by arm alone (esc pipeline's runs/<method>)
+    needed = ("arm",) if len(tasks) == 1 else ("task", "arm")
+    for key, template, fields, must in (("runs", runs, ("task", "arm"), needed),
+                                        ("reports", reports, ("task",), ("task",))):
+        try:
+            filled = template.format(**{f: f"<{f}>" for f in fields})
+        except (KeyError, IndexError, ValueError):
+            raise fail(key, f"{template!r}: may name only "
+                       f"{' and '.join('{' + f + '}' for f in fields)}") from None
+        if not all(f"<{f}>" in filled for f in must):
+            raise fail(key, f"{template!r}: must name "
+                       f"{' and '.join('{' + f + '}' for f in must)}")
+
+    for task, table in tasks.items():  # the name first (a registered id takes no sizes)
+        try:
+            resolve_task(table.get("id", task))
+            resolve_task(table.get("id", task), table.get("room_size"), table.get("boxes"),
+                         table.get("max_episode_steps"))
+        except EscError as err:
+            raise fail(f"tasks.{task}", _keys(str(err))) from None
+    set_art = None if set_pending else _open_set(data, arms, root, set_path, fail)
+    work = WORK_ROOT / name
+    cells = []
+    for task, task_table in tasks.items():
+        labels: dict[str, str] = {}
+        for arm, arm_table in arms.items():
+            if task not in arm_table.get("tasks", tasks):
+                continue
+            cell = _cell(data, task, task_table, arm, arm_table, set_art, set_pending, fail)
+            cell = Cell(task, arm, *cell, kept=study_dir / runs.format(task=task, arm=arm),
+                        work=work / task / arm)
+            label = run_label(cell.run_config)
+            if label in labels:
+                raise fail(f"arms.{arm}", f"on {task}, its runs would be labelled {label}, as "
+                           f"arms.{labels[label]}'s are; eval tells arms apart by method and "
+                           "ablation options only, so give one of them another method or "
+                           "ablation, or drop it")
+            labels[label] = arm
+            cells.append(cell)
+    return Study(file, name, study_dir, tuple(tasks), tuple(arms), tuple(cells), reports)
+
+
+def _check_keys(table: dict, known: dict, where: str, fail) -> None:
+    for key, value in table.items():
+        if key not in known:
+            raise fail(where, f"unknown key '{key}'; known keys: {', '.join(known)}")
+        kind = known[key]
+        if kind == "epsilons":
+            values = value if isinstance(value, list) else [value]
+            ok = values and all(isinstance(v, int | float) and not isinstance(v, bool)
+                                for v in values)
+            want = "a probability, or a list of them"
+        elif kind is int:
+            ok, want = isinstance(value, int) and not isinstance(value, bool), "an integer"
+        elif kind is list:
+            ok, want = isinstance(value, list), "a list"
+        else:
+            ok, want = isinstance(value, kind), {str: "a string", dict: "a table"}[kind]
+        if not ok:
+            raise fail(f"{where}.{key}" if where != "the top level" else key,
+                       f"{value!r}: expected {want}")
+
+
+def _open_set(data: dict, arms: dict, root: Path, set_path: Path | None,
+              fail) -> Artifact | None:
+    """The set, if an arm needs one: it must exist and pass open's checks, its sf with it."""
+    needs = [a for a, t in arms.items() if t["method"] in NEEDS_SET]
+    if not needs:
+        return None
+    if "set" not in data and set_path is None:
+        raise fail("set", f"missing; arms.{needs[0]} ({arms[needs[0]]['method']}) needs a set "
+                   "artifact (esc build-set): set = \"path/to/set\", relative to the file")
+    try:
+        set_art = open_artifact(Path(set_path) if set_path is not None else root / data["set"],
+                                kind="set")
+        set_art.input_artifact("sf")
+    except EscError as err:
+        raise fail("set", str(err)) from None
+    return set_art
+
+
+def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
+          set_art: Artifact | None, set_pending: bool, fail) -> tuple:
+    """(config, run config, id, set path) of one (task, arm); no id (``""``) while the set
+    is still to be built."""
+    layers = (data, task_table, arm_table)
+    options = {k: v for layer in layers for k, v in layer.items() if k in RUN_OPTIONS}
+    method = arm_table["method"]
+    # random has no network: the hp every arm shares (top level, task) are not its own
+    shared = () if method == RANDOM else (data, task_table)
+    hp = {k: _hp_text(v) for layer in (*shared, arm_table) for k, v in layer.get("hp", {}).items()}
+    try:
+        given = options.get("eval_epsilon")
+        epsilons = None if given is None else tuple(
+            float(e) for e in (given if isinstance(given, list) else [given]))
+        epsilons, hyper = expand(options.get("protocol"), method, epsilons, hp)
+        config = FinetuneConfig(
+            task=task_table.get("id", task), method=method,
+            **{k: options[k] for k in ("seeds", "steps", "eval_every", "eval_episodes", "seed",
+                                       "precision") if k in options},
+            room_size=task_table.get("room_size"), boxes=task_table.get("boxes"),
+            max_episode_steps=task_table.get("max_episode_steps"), hyper=hyper,
+            eval_epsilon=epsilons[0] if len(epsilons) == 1 else epsilons,
+            protocol=options.get("protocol"))
+        config.validate()
+        spec = resolve_task(config.task, config.room_size, config.boxes,
+                            config.max_episode_steps)
+        manifest_config = run_config(config, spec, make_hyper(method, config.hyper))
+    except EscError as err:
+        raise fail(f"{task}/{arm}", _keys(str(err))) from None
+    set_path = set_art.path if set_art is not None and method in NEEDS_SET else None
+    run_id = "" if set_pending else artifact_id("run", manifest_config,
+                                                 input_ids(method, set_art))
+    return config, manifest_config, run_id, set_path
+
+
+def _keys(message: str) -> str:
+    """finetune's message with its flags named as the study file's keys."""
+    return FLAGS.sub(lambda m: m.group(1).replace("-", "_"), message)
+
+
+def _hp_text(value):
+    """An hp value as ``--hp`` gives it (text), so make_hyper parses it alike: 8.5 for an
+    integer is refused, not truncated; a list is a tuple's ``256,256``."""
+    if isinstance(value, list):
+        return ",".join(str(v) for v in value)
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def input_ids(method: str, set_art: Artifact | None) -> dict[str, str]:
+    """The input ids a run of ``method`` records (as
+    :func:`esc_cli.downstream.finetune.open_pretrained` opens them), read from the set's
+    lineage: the vae and dataset need not be here."""
+    if method not in NEEDS_SET or method == RANDOM:
+        return {}
+    sf = set_art.input_artifact("sf")
+    if method == "dqn-embodied":
+        return {"set": set_art.id, "sf": sf.id}
+    if method == "dqn-vae":
+        return {"vae": sf.inputs["vae"]["id"]}
+    return {"dataset": sf.inputs["dataset"]["id"]}  # er

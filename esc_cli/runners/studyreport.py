@@ -1,0 +1,173 @@
+"""`esc study report`: ``esc eval``'s report per task, and one view across the tasks.
+
+Per task, the study's complete runs (kept and full alike) go through :func:`esc_cli.analysis.report.
+evaluate` into ``<dir>/<task>/`` (``reports`` in the study file moves it; ``--out DIR``:
+``DIR/<task>/``); a report with the same id already there is reused. Across the tasks, into
+``<dir>`` (or ``--out``):
+
+- ``study.json``: per task, each arm's final success, IQM and AUC with their intervals, its
+  verdict against ``dqn`` (eval's rule, P(arm > dqn) on final success) and, where the study
+  has a ``random`` arm, against random; the paper's four claims; the arms not run yet;
+- ``study.md``: the same as tables;
+- ``study.png``: a row per task, a line per arm (mean success, bootstrap band).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from esc_cli.analysis import stats
+from esc_cli.analysis.claims import claims_markdown
+from esc_cli.analysis.report import EvalConfig, evaluate, load_runs, method_rng, read_summary
+from esc_cli.analysis.reportplots import colour_of
+from esc_cli.analysis.runlabels import BASELINE, CONFIDENCE, RANDOM, method_sort_key
+from esc_cli.analysis.verdicts import compare
+from esc_cli.base.artifacts import EscError
+from esc_cli.runners.study import status
+from esc_cli.runners.studyfile import Study
+
+NUMBERS = ("final_success", "ci_low", "ci_high", "iqm", "iqm_ci_low", "iqm_ci_high", "auc",
+           "auc_ci_low", "auc_ci_high")
+
+
+def report(study: Study, out: Path | None = None, config: EvalConfig | None = None) -> dict:
+    """Write every task's report and the study's view; returns study.json's dict."""
+    config = config or EvalConfig()
+    config.validate()
+    rows = status(study)
+    result = {"study": study.name, "file": str(study.file), "tasks": {}}
+    curves = {}
+    for task in study.tasks:
+        task_rows = [r for r in rows if r.cell.task == task]
+        done = [r for r in task_rows if r.state == "complete"]
+        entry = {"missing": [r.cell.arm for r in task_rows if r.state != "complete"],
+                 "arms": {}}
+        result["tasks"][task] = entry
+        if not done:
+            continue
+        target = study.report_dir(task, out)
+        artifact, _ = evaluate(config, [r.path for r in done], out=target)
+        summary = read_summary(artifact)
+        _, methods = load_runs([r.path for r in done], config.eval_epsilon)
+        entry["report"] = str(artifact.path)
+        for row in done:
+            label = next(m for m, s in summary["methods"].items() if row.cell.id in s["runs"])
+            entry["arms"][row.cell.arm] = _arm(row.cell, label, summary, methods, config)
+        entry["claims"] = summary.get("claims", {})
+        entry["on_the_floor"] = summary.get("on_the_floor")
+        curves[task] = _read_curves(artifact.path / "curves.csv", entry["arms"])
+    target = out if out is not None else study.dir
+    target.mkdir(parents=True, exist_ok=True)
+    (target / "study.json").write_text(json.dumps(result, indent=2) + "\n")
+    (target / "study.md").write_text(study_markdown(result))
+    plot_study(target / "study.png", study.name, curves)
+    return result
+
+
+def _arm(cell, label: str, summary: dict, methods: dict, config: EvalConfig) -> dict:
+    """One arm's numbers and verdicts on one task."""
+    s = summary["methods"][label]
+    arm = {"method": cell.config.method, "label": label, "seeds": s["seeds"],
+           **{k: s[k] for k in NUMBERS}}
+    if label != BASELINE and BASELINE in methods and cell.config.method != RANDOM:
+        p = stats.prob_improvement(methods[label].success[:, -1],
+                                   methods[BASELINE].success[:, -1], config.bootstrap_samples,
+                                   method_rng(config.seed, f"{label}>{BASELINE}"))
+        arm["vs_dqn"] = compare(s, summary["methods"][BASELINE], p, config.min_seeds)
+        arm["vs_dqn_prob_improvement"] = p
+    if "vs_random" in s:
+        arm["vs_random"] = s["vs_random"]
+        arm["vs_random_prob_improvement"] = s["vs_random_prob_improvement"]
+    return arm
+
+
+def _read_curves(path: Path, arms: dict) -> dict[str, dict]:
+    """arm -> {step, mean, ci_low, ci_high} arrays from a report's curves.csv."""
+    by_label: dict[str, list] = {}
+    with path.open(newline="") as file:
+        for row in csv.DictReader(file):
+            by_label.setdefault(row["method"], []).append(row)
+    found = {}
+    for arm, numbers in arms.items():
+        rows = by_label.get(numbers["label"], [])
+        if not rows:
+            raise EscError(f"{path}: has no curve of {numbers['label']}; the report is damaged")
+        found[arm] = {k: np.array([float(r[k]) for r in rows])
+                      for k in ("step", "mean", "ci_low", "ci_high")}
+        found[arm]["label"] = numbers["label"]
+    return found
+
+
+def _interval(low: float, high: float) -> str:
+    return f"[{low:.3f}, {high:.3f}]"
+
+
+def study_markdown(result: dict) -> str:
+    pct = round(100 * CONFIDENCE)
+    lines = [f"# study {result['study']}", "",
+             f"From `{result['file']}`. Final success is the mean over seeds at the last "
+             f"evaluation, IQM its interquartile mean, AUC the mean success over all "
+             f"evaluations; intervals are {pct}% bootstrap intervals over seeds. *vs dqn* is "
+             "eval's verdict rule on P(arm > dqn) and the final-success intervals (each task's "
+             "report says it in full); *vs random* the same against the uniform policy.", ""]
+    for task, entry in result["tasks"].items():
+        lines += [f"## {task}", ""]
+        if not entry["arms"]:
+            lines += [f"No run is complete yet (missing: {', '.join(entry['missing'])}).", ""]
+            continue
+        lines += [f"Report: `{entry['report']}`.", "",
+                  f"| arm | label | seeds | final success | {pct}% CI | IQM | {pct}% CI | AUC "
+                  f"| {pct}% CI | vs dqn | vs random |",
+                  "|---|---|---:|---:|---|---:|---|---:|---|---|---|"]
+        for arm, a in entry["arms"].items():
+            lines.append(
+                f"| {arm} | {a['label']} | {a['seeds']} | {a['final_success']:.3f} "
+                f"| {_interval(a['ci_low'], a['ci_high'])} | {a['iqm']:.3f} "
+                f"| {_interval(a['iqm_ci_low'], a['iqm_ci_high'])} | {a['auc']:.3f} "
+                f"| {_interval(a['auc_ci_low'], a['auc_ci_high'])} "
+                f"| {a.get('vs_dqn', '-')} | {a.get('vs_random', '-')} |")
+        if entry["missing"]:
+            lines += ["", f"Not complete yet: {', '.join(entry['missing'])}."]
+        claims = claims_markdown(entry.get("claims", {}))
+        if claims:
+            lines += ["", "The paper's four claims on this task:", "", *claims]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_study(path: Path, name: str, curves: dict[str, dict]) -> None:
+    """A row per task, a line per arm: mean success with its bootstrap band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
+
+    tasks = list(curves) or ["(no complete run)"]
+    fig, axes = plt.subplots(len(tasks), 1, figsize=(8, 3.6 * len(tasks)), dpi=110,
+                             squeeze=False, layout="constrained")
+    labels = sorted({c["label"] for arms in curves.values() for c in arms.values()},
+                    key=method_sort_key)
+    colours = colour_of(dict.fromkeys(labels))
+    for ax, task in zip(axes[:, 0], tasks, strict=True):
+        for arm, c in curves.get(task, {}).items():
+            (line,) = ax.plot(c["step"], c["mean"], linewidth=1.6, color=colours[c["label"]],
+                              label=arm if arm == c["label"] else f"{arm} ({c['label']})")
+            ax.fill_between(c["step"], c["ci_low"], c["ci_high"], color=line.get_color(),
+                            alpha=0.18, linewidth=0)
+        ax.set_title(task)
+        ax.set_ylabel("success rate")
+        ax.set_ylim(-0.02, 1.02)
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))
+        ax.grid(alpha=0.3)
+        if curves.get(task):
+            ax.legend(fontsize=8, frameon=False, loc="upper left")
+    axes[-1, 0].set_xlabel("environment steps")
+    fig.suptitle(f"study {name}: mean success over seeds, {round(100 * CONFIDENCE)}% "
+                 "bootstrap band")
+    fig.savefig(path, metadata={"Software": None})
+    plt.close(fig)
