@@ -148,6 +148,13 @@ def test_paper_verdict_report_reproduces_the_committed_numbers(tmp_path):
     assert len(study["tasks"]["put-near"]["missing"]) == 7
     assert (out / "study.png").stat().st_size > 0 and "## pickup-grey-box" in (
         out / "study.md").read_text()
+    # reported again with another rule, the study's earlier reports are replaced, not refused
+    esc("study", "report", "studies/paper-verdict.toml", "--out", out, "--min-seeds", "20",
+        cwd=ROOT)
+    for task in ("goal", "pickup-grey-box"):
+        again = json.loads((out / task / "summary.json").read_text())
+        assert again["min_seeds"] == 20
+        assert set(again["comparisons"].values()) == {"too few seeds"}
 
 
 def test_the_study_ids_are_finetunes_ids(tiny_set, tmp_path):

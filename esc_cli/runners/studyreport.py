@@ -26,12 +26,19 @@ from esc_cli.analysis.report import EvalConfig, evaluate, load_runs, method_rng,
 from esc_cli.analysis.reportplots import colour_of
 from esc_cli.analysis.runlabels import BASELINE, CONFIDENCE, RANDOM, method_sort_key
 from esc_cli.analysis.verdicts import compare
-from esc_cli.base.artifacts import EscError
+from esc_cli.base.artifacts import EscError, open_artifact
 from esc_cli.runners.study import status
 from esc_cli.runners.studyfile import Study
 
 NUMBERS = ("final_success", "ci_low", "ci_high", "iqm", "iqm_ci_low", "iqm_ci_high", "auc",
            "auc_ci_low", "auc_ci_high")
+
+
+def holds_report(path: Path) -> bool:
+    try:
+        return open_artifact(path).kind == "report"
+    except EscError:
+        return False
 
 
 def report(study: Study, out: Path | None = None, config: EvalConfig | None = None) -> dict:
@@ -50,7 +57,10 @@ def report(study: Study, out: Path | None = None, config: EvalConfig | None = No
         if not done:
             continue
         target = study.report_dir(task, out)
-        artifact, _ = evaluate(config, [r.path for r in done], out=target)
+        # a report there is this study's earlier view of the task (fewer arms, another
+        # epsilon): replaced; anything else there is refused by evaluate, as by esc eval
+        artifact, _ = evaluate(config, [r.path for r in done], out=target,
+                               force=holds_report(target))
         summary = read_summary(artifact)
         _, methods = load_runs([r.path for r in done], config.eval_epsilon)
         entry["report"] = str(artifact.path)
