@@ -360,13 +360,25 @@ def evaluate(
     run_paths: list[Path],
     out: Path | None = None,
     force: bool = False,
+    replace: bool = False,
 ) -> tuple[Artifact, bool]:
-    """Run the stage; returns the report artifact and whether it already existed (skipped)."""
+    """Run the stage; returns the report artifact and whether it already existed (skipped).
+    ``replace``: a report of other runs or another rule at ``out`` is replaced (one of the
+    same id is reused); without it, refused."""
     config.validate()
     task, methods = load_runs(run_paths, config.eval_epsilon)
-    writer = ArtifactWriter("report", config.id_config(), inputs=input_names(methods),
-                            out=out, force=force)
-    existing = writer.existing()
+
+    def writer_for(force: bool) -> ArtifactWriter:
+        return ArtifactWriter("report", config.id_config(), inputs=input_names(methods),
+                              out=out, force=force)
+
+    writer = writer_for(force)
+    try:
+        existing = writer.existing()
+    except EscError:
+        if not replace:
+            raise
+        writer, existing = writer_for(True), None
     if existing is not None:
         return existing, True
     method_summaries = {m: summarize_method(c, config) for m, c in methods.items()}

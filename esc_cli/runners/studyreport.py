@@ -60,7 +60,7 @@ def report(study: Study, out: Path | None = None, config: EvalConfig | None = No
         # a report there is this study's earlier view of the task (fewer arms, another
         # epsilon): replaced; anything else there is refused by evaluate, as by esc eval
         artifact, _ = evaluate(config, [r.path for r in done], out=target,
-                               force=holds_report(target))
+                               replace=holds_report(target))
         summary = read_summary(artifact)
         _, methods = load_runs([r.path for r in done], config.eval_epsilon)
         entry["report"] = str(artifact.path)
