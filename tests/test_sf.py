@@ -237,19 +237,25 @@ def test_same_inputs_same_id_and_weights(tiny_dataset, tiny_vae, tiny_sf, tmp_pa
     assert off.id != tiny_sf.id
 
 
-def test_interrupted_run_resumes_bit_identically(tiny_dataset, tiny_vae, tiny_sf, tmp_path,
-                                                 monkeypatch):
-    out = tmp_path / "sf"
-
+def interrupted_then_resumed(dataset, vae, out, config, monkeypatch):
+    """Train with checkpoints every 25 steps, interrupted just before the evaluation (so
+    nothing is committed), then resume with ``--resume``; returns the resumed artifact."""
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt
 
     with monkeypatch.context() as patch:
         patch.setattr(sf_stage, "evaluate", interrupt)
         with pytest.raises(KeyboardInterrupt):
-            train(tiny_dataset, tiny_vae, out, checkpoint_every=25)
+            train(dataset, vae, out, config, checkpoint_every=25)
     assert not out.exists()
-    resumed, _ = train(tiny_dataset, tiny_vae, out, checkpoint_every=25, resume=True)
+    resumed, _ = train(dataset, vae, out, config, checkpoint_every=25, resume=True)
+    return resumed
+
+
+def test_interrupted_run_resumes_bit_identically(tiny_dataset, tiny_vae, tiny_sf, tmp_path,
+                                                 monkeypatch):
+    out = tmp_path / "sf"
+    resumed = interrupted_then_resumed(tiny_dataset, tiny_vae, out, TINY, monkeypatch)
     assert resumed.metrics["steps_resumed_from"] == 25
     a = load_file(str(tiny_sf.path / "model.safetensors"))
     b = load_file(str(resumed.path / "model.safetensors"))
@@ -343,16 +349,8 @@ def test_own_adversary_steps_fit_the_classifier_and_resume_exactly(tiny_dataset,
     config = dataclasses.replace(TINY, adversary_norm=True, adversary_steps=4)
     whole, _ = train(tiny_dataset, tiny_vae, tmp_path / "whole", config)
     assert whole.config["adversary_steps"] == 4
-    out = tmp_path / "cut"
-
-    def interrupt(*args, **kwargs):
-        raise KeyboardInterrupt
-
-    with monkeypatch.context() as patch:
-        patch.setattr(sf_stage, "evaluate", interrupt)
-        with pytest.raises(KeyboardInterrupt):
-            train(tiny_dataset, tiny_vae, out, config, checkpoint_every=25)
-    resumed, _ = train(tiny_dataset, tiny_vae, out, config, checkpoint_every=25, resume=True)
+    resumed = interrupted_then_resumed(tiny_dataset, tiny_vae, tmp_path / "cut", config,
+                                       monkeypatch)
     assert resumed.metrics["steps_resumed_from"] == 25 and resumed.id == whole.id
     a = load_file(str(whole.path / "model.safetensors"))
     b = load_file(str(resumed.path / "model.safetensors"))
