@@ -355,3 +355,16 @@ def test_a_study_on_two_ray_nodes_survives_a_lost_node(tiny_set, tmp_path, refer
     assert run.manifest["runtime"]["backend"] == "ray"
     assert sum(run.manifest["runtime"]["retries"].values()) >= 1, run.manifest["runtime"]
     assert run.metrics["retries"] >= 1
+
+
+@pytest.mark.parametrize("file", sorted((ROOT / "studies").glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_study_loads_and_its_kept_runs_carry_its_ids(file, monkeypatch):
+    # status refuses a kept run whose id is not the one the file gives (a kept run copied
+    # between studies, as variants-screen's dqn and random rows are, must match too)
+    monkeypatch.chdir(ROOT)
+    from esc_cli.runners.study import status
+    rows = status(load_study(file))
+    assert rows
+    for row in rows:
+        if row.state == "complete" and (row.path / "manifest.json").is_file():
+            assert json.loads((row.path / "manifest.json").read_text())["id"] == row.cell.id
