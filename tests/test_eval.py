@@ -153,6 +153,27 @@ def test_summary_numbers_and_comparison_rule():
     assert stage.compare(ours, lower, above, 11) == "too few seeds"
 
 
+def test_the_auc_rule_and_issue_23s_goal_by_hand():
+    from esc_cli.analysis.verdicts import pays_off
+
+    # the same rule on the AUC's intervals: final-success intervals are not read
+    ours = {"seeds": 16, "ci_low": 0.0, "ci_high": 1.0, "auc_ci_low": 0.5, "auc_ci_high": 0.7}
+    dqn = {"seeds": 16, "ci_low": 0.0, "ci_high": 1.0, "auc_ci_low": 0.1, "auc_ci_high": 0.4}
+    above, even = {"ci_low": 0.6, "ci_high": 0.9}, {"ci_low": 0.3, "ci_high": 0.7}
+    assert stage.compare(ours, dqn, above, 10, of="auc_") == "ahead"
+    assert stage.compare(ours, dqn, above, 10) == "not distinguishable"  # final: overlap
+    assert stage.compare(ours, dqn, even, 10, of="auc_") == "not distinguishable"
+    assert stage.compare(dqn, ours, {"ci_low": 0.1, "ci_high": 0.4}, 10, of="auc_") == "behind"
+    # AUC ahead, final not behind, dqn's final reached by half of dqn's 150k steps
+    assert pays_off("ahead", "not distinguishable", 70_000, 150_000)
+    assert pays_off("ahead", "ahead", 75_000, 150_000)  # exactly half counts
+    assert not pays_off("ahead", "ahead", 80_000, 150_000)  # too slow
+    assert not pays_off("ahead", "behind", 10_000, 150_000)  # ends behind
+    assert not pays_off("not distinguishable", "ahead", 10_000, 150_000)  # AUC not ahead
+    assert not pays_off("ahead", "ahead", None, 150_000)  # never reaches dqn's final
+    assert not pays_off("too few seeds", "too few seeds", 10_000, 150_000)
+
+
 # -- the report --------------------------------------------------------------------------
 def test_report_files_hold_the_known_numbers(tmp_path, runs):
     out = tmp_path / "report"

@@ -5,6 +5,7 @@ runs and report the committed numbers."""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import shutil
@@ -230,6 +231,16 @@ def test_kept_runs_are_read_back_without_the_full_runs(tiny_set, tmp_path, refer
     arms = study["tasks"]["put-near"]["arms"]
     assert set(arms) == {"dqn", "dqn-embodied"} and arms["dqn-embodied"]["seeds"] == 2
     assert arms["dqn-embodied"]["vs_dqn"] == "too few seeds"
+    assert arms["dqn-embodied"]["auc_vs_dqn"] == "too few seeds"
+    assert arms["dqn-embodied"]["pays_off"] is False and "pays_off" not in arms["dqn"]
+    by_step: dict[int, list[float]] = {}  # dqn-embodied's curves.csv, by hand
+    with (tmp_path / "kept" / "runs" / "put-near" / "dqn-embodied" / "curves.csv").open() as f:
+        for row in csv.DictReader(f):
+            by_step.setdefault(int(row["step"]), []).append(float(row["success_rate"]))
+    reached = [s for s, v in sorted(by_step.items())
+               if sum(v) / len(v) >= arms["dqn"]["final_success"]]
+    assert arms["dqn-embodied"]["steps_to_dqn_final"] == (reached[0] if reached else None)
+    assert "AUC vs dqn" in (tmp_path / "kept" / "study.md").read_text()
     summary = json.loads((tmp_path / "kept" / "put-near" / "summary.json").read_text())
     assert set(summary["methods"]) == {"dqn", "dqn-embodied"}
     assert (tmp_path / "kept" / "study.png").is_file()

@@ -6,21 +6,32 @@ from __future__ import annotations
 from esc_cli.analysis.runlabels import BASELINE, METHOD, RANDOM
 
 
-def compare(method: dict, baseline: dict, improvement: dict, min_seeds: int) -> str:
+def compare(method: dict, baseline: dict, improvement: dict, min_seeds: int,
+            of: str = "") -> str:
     """The verdict of dqn-embodied against a baseline.
 
     'ahead' needs both the probability-of-improvement interval above 0.5 and the
     final-success intervals apart (ours above); 'behind' the mirror image; otherwise 'not
     distinguishable' (touching intervals overlap). Below ``min_seeds`` seeds on either
-    side: 'too few seeds'.
+    side: 'too few seeds'. ``of="auc_"`` applies the same rule to the AUC's intervals (then
+    ``improvement`` is P(method > baseline) on each seed's AUC).
     """
+    low, high = f"{of}ci_low", f"{of}ci_high"
     if min(method["seeds"], baseline["seeds"]) < min_seeds:
         return "too few seeds"
-    if improvement["ci_low"] > 0.5 and method["ci_low"] > baseline["ci_high"]:
+    if improvement["ci_low"] > 0.5 and method[low] > baseline[high]:
         return "ahead"
-    if improvement["ci_high"] < 0.5 and method["ci_high"] < baseline["ci_low"]:
+    if improvement["ci_high"] < 0.5 and method[high] < baseline[low]:
         return "behind"
     return "not distinguishable"
+
+
+def pays_off(auc_vs_dqn: str, vs_dqn: str, steps_to_dqn_final: int | None,
+             dqn_final_step: int) -> bool:
+    """Issue 23's goal for a variant against dqn: AUC ahead, final success not behind, and
+    dqn's final mean success reached in at most half of dqn's steps."""
+    return (auc_vs_dqn == "ahead" and vs_dqn in ("ahead", "not distinguishable")
+            and steps_to_dqn_final is not None and 2 * steps_to_dqn_final <= dqn_final_step)
 
 
 def on_the_floor(summaries: dict) -> bool | None:

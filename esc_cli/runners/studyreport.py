@@ -22,10 +22,17 @@ import numpy as np
 
 from esc_cli.analysis import stats
 from esc_cli.analysis.claims import claims_markdown
-from esc_cli.analysis.report import EvalConfig, evaluate, load_runs, method_rng, read_summary
+from esc_cli.analysis.report import (
+    EvalConfig,
+    evaluate,
+    load_runs,
+    method_rng,
+    read_summary,
+    steps_to_threshold,
+)
 from esc_cli.analysis.reportplots import colour_of
 from esc_cli.analysis.runlabels import BASELINE, CONFIDENCE, RANDOM, method_sort_key
-from esc_cli.analysis.verdicts import compare
+from esc_cli.analysis.verdicts import compare, pays_off
 from esc_cli.base.artifacts import EscError, open_artifact
 from esc_cli.runners.study import status
 from esc_cli.runners.studyfile import Study
@@ -87,8 +94,20 @@ def _arm(cell, label: str, summary: dict, methods: dict, config: EvalConfig) -> 
         p = stats.prob_improvement(methods[label].success[:, -1],
                                    methods[BASELINE].success[:, -1], config.bootstrap_samples,
                                    method_rng(config.seed, f"{label}>{BASELINE}"))
-        arm["vs_dqn"] = compare(s, summary["methods"][BASELINE], p, config.min_seeds)
+        dqn = summary["methods"][BASELINE]
+        arm["vs_dqn"] = compare(s, dqn, p, config.min_seeds)
         arm["vs_dqn_prob_improvement"] = p
+        auc_p = stats.prob_improvement(methods[label].success.mean(axis=1),
+                                       methods[BASELINE].success.mean(axis=1),
+                                       config.bootstrap_samples,
+                                       method_rng(config.seed, f"{label}>{BASELINE}:auc"))
+        arm["auc_vs_dqn"] = compare(s, dqn, auc_p, config.min_seeds, of="auc_")
+        arm["auc_vs_dqn_prob_improvement"] = auc_p
+        # the first evaluation where the arm's mean success reaches dqn's final mean
+        arm["steps_to_dqn_final"] = steps_to_threshold(
+            methods[label].steps, methods[label].success.mean(axis=0), dqn["final_success"])
+        arm["pays_off"] = pays_off(arm["auc_vs_dqn"], arm["vs_dqn"],
+                                   arm["steps_to_dqn_final"], dqn["final_step"])
     if "vs_random" in s:
         arm["vs_random"] = s["vs_random"]
         arm["vs_random_prob_improvement"] = s["vs_random_prob_improvement"]
@@ -112,6 +131,14 @@ def _read_curves(path: Path, arms: dict) -> dict[str, dict]:
     return found
 
 
+def _steps(steps) -> str:
+    return "never" if steps is None else steps if isinstance(steps, str) else f"{steps:,}"
+
+
+def _yes_no(flag: bool | None) -> str:
+    return "-" if flag is None else "yes" if flag else "no"
+
+
 def _interval(low: float, high: float) -> str:
     return f"[{low:.3f}, {high:.3f}]"
 
@@ -123,7 +150,11 @@ def study_markdown(result: dict) -> str:
              f"evaluation, IQM its interquartile mean, AUC the mean success over all "
              f"evaluations; intervals are {pct}% bootstrap intervals over seeds. *vs dqn* is "
              "eval's verdict rule on P(arm > dqn) and the final-success intervals (each task's "
-             "report says it in full); *vs random* the same against the uniform policy.", ""]
+             "report says it in full), *AUC vs dqn* the same rule on each seed's AUC; *vs "
+             "random* the same against the uniform policy. *Reaches dqn's final* is the first "
+             "evaluation step where the arm's mean success is at least dqn's final mean; "
+             "*pays off* (issue 23's goal): AUC ahead of dqn, final success not behind, and "
+             "dqn's final reached in at most half of dqn's steps.", ""]
     for task, entry in result["tasks"].items():
         lines += [f"## {task}", ""]
         if not entry["arms"]:
@@ -131,15 +162,18 @@ def study_markdown(result: dict) -> str:
             continue
         lines += [f"Report: `{entry['report']}`.", "",
                   f"| arm | label | seeds | final success | {pct}% CI | IQM | {pct}% CI | AUC "
-                  f"| {pct}% CI | vs dqn | vs random |",
-                  "|---|---|---:|---:|---|---:|---|---:|---|---|---|"]
+                  f"| {pct}% CI | vs dqn | AUC vs dqn | reaches dqn's final | pays off "
+                  "| vs random |",
+                  "|---|---|---:|---:|---|---:|---|---:|---|---|---|---:|---|---|"]
         for arm, a in entry["arms"].items():
             lines.append(
                 f"| {arm} | {a['label']} | {a['seeds']} | {a['final_success']:.3f} "
                 f"| {_interval(a['ci_low'], a['ci_high'])} | {a['iqm']:.3f} "
                 f"| {_interval(a['iqm_ci_low'], a['iqm_ci_high'])} | {a['auc']:.3f} "
                 f"| {_interval(a['auc_ci_low'], a['auc_ci_high'])} "
-                f"| {a.get('vs_dqn', '-')} | {a.get('vs_random', '-')} |")
+                f"| {a.get('vs_dqn', '-')} | {a.get('auc_vs_dqn', '-')} "
+                f"| {_steps(a.get('steps_to_dqn_final', '-'))} "
+                f"| {_yes_no(a.get('pays_off'))} | {a.get('vs_random', '-')} |")
         if entry["missing"]:
             lines += ["", f"Not complete yet: {', '.join(entry['missing'])}."]
         claims = claims_markdown(entry.get("claims", {}))
