@@ -12,6 +12,7 @@ from safetensors.torch import save_file
 from typer.testing import CliRunner
 
 from esc_cli.analysis import diagnose as dg
+from esc_cli.analysis import offline
 from esc_cli.base.artifacts import ArtifactWriter, open_artifact
 from esc_cli.cli import app
 from esc_cli.downstream.tables import ViewTable, sf_projector
@@ -88,7 +89,7 @@ def replay_views(set_art, cfg: dg.DiagnoseConfig):
     projection = Projection(torch.zeros(1, sf.latent_dim))
     views = ViewTable({"psi": sf, "protos": sf_projector(sf, projection)})
     spec = resolve_task(cfg.task, cfg.room_size, cfg.boxes, cfg.max_episode_steps)
-    return dg.collect_replay(spec, cfg.replay_episodes, cfg.seed, views)
+    return offline.collect_replay(spec, cfg.replay_episodes, cfg.seed, views)
 
 
 def test_random_policy_success_counts_the_replays_successful_episodes(tiny_set, tmp_path):
@@ -135,7 +136,7 @@ def test_one_prototype_explains_no_value(tiny_set, tmp_path):
 
 
 # -- the tabular pieces by hand --------------------------------------------------------------
-def chain_replay() -> dg.Replay:
+def chain_replay() -> offline.Replay:
     """States 0 -> 1 -> 2: from 0, action 2 reaches 1 (r 0); from 1, action 3 ends (r 1);
     every other action stays put with r 0."""
     s = np.array([0, 0, 1, 1])
@@ -143,12 +144,12 @@ def chain_replay() -> dg.Replay:
     r = np.array([0.0, 0.0, 1.0, 0.0])
     s2 = np.array([1, 0, 2, 1])
     term = np.array([0.0, 0.0, 1.0, 0.0])
-    return dg.Replay(s, a, r, s2, term, state_view=np.arange(3), state_index={},
+    return offline.Replay(s, a, r, s2, term, state_view=np.arange(3), state_index={},
                      views=ViewTable(), episodes=1, successes=1)
 
 
 def test_tabular_q_learning_and_algorithm2_with_one_group_per_pair_by_hand():
-    tab = dg.Tabular(chain_replay(), gamma=0.5, max_iterations=100, tol=1e-12)
+    tab = offline.Tabular(chain_replay(), gamma=0.5, max_iterations=100, tol=1e-12)
     q = tab.q_learning()
     assert q.converged
     expected = torch.zeros(3, 6, dtype=torch.float64)
@@ -159,15 +160,15 @@ def test_tabular_q_learning_and_algorithm2_with_one_group_per_pair_by_hand():
     assert identity.converged
     torch.testing.assert_close(identity.q, expected)
     values = tab.transition_values(q.q)
-    assert dg.explained_share(values, tab.pair) == pytest.approx(1.0)  # deterministic
-    assert dg.explained_share(values, torch.zeros(4, dtype=torch.long)) == 0.0
+    assert offline.explained_share(values, tab.pair) == pytest.approx(1.0)  # deterministic
+    assert offline.explained_share(values, torch.zeros(4, dtype=torch.long)) == 0.0
 
 
 def test_explained_share_by_hand():
     values = torch.tensor([1.0, 3.0, 10.0, 10.0], dtype=torch.float64)
     groups = torch.tensor([0, 0, 1, 1])
     # total SS about the mean 6: 25 + 9 + 16 + 16 = 66; within: 1 + 1 + 0 + 0 = 2
-    assert dg.explained_share(values, groups) == pytest.approx(1 - 2 / 66)
+    assert offline.explained_share(values, groups) == pytest.approx(1 - 2 / 66)
 
 
 # -- bad input -----------------------------------------------------------------------------
@@ -223,7 +224,7 @@ def test_a_set_whose_dataset_is_gone_still_diagnoses_without_the_pretrain_distan
 def test_shaped_sweeps_by_hand():
     """One sweep with the oracle potential Phi = V* already points state 0 the right way;
     unshaped, one sweep leaves state 0 all zeros (the reward is two steps away)."""
-    tab = dg.Tabular(chain_replay(), gamma=0.5, max_iterations=100, tol=1e-12)
+    tab = offline.Tabular(chain_replay(), gamma=0.5, max_iterations=100, tol=1e-12)
     plain = tab.shaped_sweeps(1, None)
     assert plain[0].abs().max() == 0.0 and plain[1, 3] == 1.0
     phi = torch.tensor([0.5, 1.0, 0.0], dtype=torch.float64)  # V*(0), V*(1), terminal
@@ -238,7 +239,7 @@ def test_shaped_sweeps_by_hand():
 
 def test_diagnosis_reports_offline_shaping(tiny_set, tmp_path):
     art, _ = dg.diagnose(config(), tiny_set.path, out=tmp_path / "d", quiet=True)
-    for k in dg.SHAPING_SWEEPS:
+    for k in offline.SHAPING_SWEEPS:
         for name in dg.SHAPING_POLICIES:
             assert 0.0 <= art.metrics[f"offline_success_{name}_k{k}"] <= 1.0
     assert "shaped by the set's V_proj (ours)" in dg.read_report(art)
