@@ -21,7 +21,9 @@ import numpy as np
 import zarr
 
 from esc_cli.base.artifacts import dir_bytes
-from esc_cli.interop.minari_io import export_minari, import_minari, require_minari, using_root
+from esc_cli.interop.minari_export import export_minari
+from esc_cli.interop.minari_import import import_minari
+from esc_cli.interop.minari_io import require_minari, using_root
 from esc_cli.pretrain.collect import ARRAYS, CollectConfig, collect
 
 

@@ -36,9 +36,9 @@ def export_minari(
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Write a dataset as a Minari dataset: one episode per esc episode, rewards 0."""
-    from esc_cli.interop import minari_io
+    from esc_cli.interop import minari_export
 
-    result = minari_io.export_minari(dataset, dataset_id, minari_path=minari_path, force=force,
+    result = minari_export.export_minari(dataset, dataset_id, minari_path=minari_path, force=force,
                                      quiet=as_json)
     if as_json:
         sys.stdout.write(json.dumps(result.as_json(), indent=2) + "\n")
@@ -68,9 +68,9 @@ def import_minari(
     as_json: Json = False,
 ) -> None:
     """Turn a local Minari dataset of MiniGrid views into a dataset artifact."""
-    from esc_cli.interop import minari_io
+    from esc_cli.interop import minari_import
 
-    artifact, skipped = minari_io.import_minari(
+    artifact, skipped = minari_import.import_minari(
         dataset_id, out=out, minari_path=minari_path, domain_labels=domain_labels,
         drop_done=drop_done, force=force, quiet=as_json)
     report(artifact, as_json, skipped)

@@ -68,7 +68,8 @@ ON_THEIR_OWN = ("esc_cli.base.artifacts", "esc_cli.pretrain.collect", "esc_cli.p
                 "esc_cli.pretrain.sf", "esc_cli.pretrain.embodied_set",
                 "esc_cli.analysis.diagnose", "esc_cli.downstream.finetune",
                 "esc_cli.analysis.report", "esc_cli.runners.study", "esc_cli.runners.pipeline",
-                "esc_cli.interop.minari_io", "esc_cli.cli")
+                "esc_cli.interop.minari_export",
+                "esc_cli.interop.minari_import", "esc_cli.cli")
 
 
 LAYER_PACKAGES = ("esc_cli.base", "esc_cli.pretrain", "esc_cli.downstream", "esc_cli.analysis",
