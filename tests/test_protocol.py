@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import csv
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -389,3 +391,25 @@ def test_protocol_options_label_runs_apart_unless_shared(tmp_path):
     rnd, _ = ft.finetune(small("random", seeds=1), out=tmp_path / "r", quiet=True)
     _, methods = load_runs([three.path, rnd.path])  # shared by every learner: not a label
     assert set(methods) == {"dqn", "random"}
+
+
+def test_the_screens_rule_picks_options_helpful_somewhere_and_harmful_nowhere(tmp_path):
+    """examples/protocol_choice.py on a hand-built study.json: helpful = ahead of `paper` on
+    final success or AUC; harmful = behind on either; a missing row is not screened."""
+    def arm(final, auc):
+        return {"vs_dqn": final, "auc_vs_dqn": auc}
+
+    nd = "not distinguishable"
+    study = {"tasks": {
+        "a": {"arms": {"paper": {}, "random": {}, "good": arm(nd, "ahead"),
+                       "mixed": arm("ahead", nd), "flat": arm(nd, nd)}, "missing": ["late"]},
+        "b": {"arms": {"paper": {}, "good": arm(nd, nd), "mixed": arm(nd, "behind"),
+                       "flat": arm(nd, nd), "late": arm("ahead", "ahead")}, "missing": []}}}
+    file = tmp_path / "study.json"
+    file.write_text(json.dumps(study))
+    out = subprocess.run([sys.executable, str(ROOT / "examples/protocol_choice.py"), str(file)],
+                         capture_output=True, text=True, check=True).stdout
+    assert "candidate so far: eps 0.05 + good + late\n" in out  # mixed is harmful on b
+    assert "| `mixed` | helpful (final ahead, AUC not distinguishable) | harmful" in out
+    assert "| `late` | not screened yet | helpful" in out
+    assert "not screened on every task yet: late" in out
