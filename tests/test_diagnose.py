@@ -243,3 +243,35 @@ def test_diagnosis_reports_offline_shaping(tiny_set, tmp_path):
         for name in dg.SHAPING_POLICIES:
             assert 0.0 <= art.metrics[f"offline_success_{name}_k{k}"] <= 1.0
     assert "shaped by the set's V_proj (ours)" in dg.read_report(art)
+
+
+def test_split_groups_by_hand():
+    """Each group splits at the lower median of its seen pairs' values: pairs above it move
+    to group g + n_groups; unseen pairs and groups of equal values stay."""
+    tab = offline.Tabular(chain_replay(), gamma=0.5, max_iterations=100, tol=1e-12)
+    seen = tab.pair_counts > 0  # (18,): the chain's states 0 and 1 are seen, 2 is terminal
+    groups = torch.zeros(3, 6, dtype=torch.int64)
+    groups[1] = 1  # group 0: state 0's pairs (and state 2's, unseen); group 1: state 1's
+    values = torch.arange(18, dtype=torch.float64)
+    values[6:12] = 7.0  # state 1: all equal, no split
+    split = offline.split_groups(groups, 2, tab, values)
+    flat, base = split.reshape(-1), groups.reshape(-1)
+    assert torch.equal(flat[~seen], base[~seen])  # unseen pairs stay
+    assert (flat[6:12][seen[6:12]] == 1).all()  # equal values: not split
+    # state 0's seen pairs are (0, 0) and (0, 2), values 0 and 2: the lower median is 0, so
+    # (0, 2) moves to group 0 + 2
+    assert seen[:6].tolist() == [True, False, True, False, False, False]
+    assert flat[0] == 0 and flat[2] == 2
+    assert int(split.max()) == 2
+
+
+def test_diagnosis_screens_splitting_prototypes_offline(tiny_set, tmp_path):
+    art, _ = dg.diagnose(config(), tiny_set.path, out=tmp_path / "d", quiet=True)
+    m = art.metrics
+    for name in ("split", "split_random", "split_oracle"):
+        assert 0.0 <= m[f"offline_success_{name}"] <= 1.0
+        # a finer partition never explains less of the value's variance, and hits at least
+        # as many groups, at most twice as many
+        assert m[f"value_r2_{name}"] >= m["value_r2_prototype"] - 1e-9
+        assert m["prototypes_hit"] <= m[f"groups_hit_{name}"] <= 2 * m["prototypes_hit"]
+    assert "split at its V_proj targets' median (ours)" in dg.read_report(art)

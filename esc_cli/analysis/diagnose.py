@@ -45,6 +45,7 @@ from esc_cli.analysis.offline import (
     explained_share,
     greedy_success,
     shaping_offline,
+    split_offline,
 )
 from esc_cli.base.artifacts import Artifact, ArtifactWriter, EscError, input_paths, open_artifact
 from esc_cli.base.console import progress
@@ -190,6 +191,14 @@ MD_ROWS = (
           ("q", "tabular Q-iteration, unshaped"),
           ("shaping", "shaped by the set's V_proj (ours)"),
           ("oracle_shaping", "shaped by the oracle potential over the set (ceiling)"))),
+    ("offline_success_split", "Algorithm 2, each prototype split at its V_proj targets' "
+     "median (ours)"),
+    ("offline_success_split_random", "Algorithm 2, each prototype split at random"),
+    ("offline_success_split_oracle", "Algorithm 2, each prototype split at Q*'s median "
+     "(ceiling)"),
+    ("value_r2_split", "value variance explained by the split prototypes"),
+    ("value_r2_split_random", "value variance explained by the random split"),
+    ("value_r2_split_oracle", "value variance explained by the oracle split"),
 )
 
 
@@ -307,6 +316,9 @@ def _diagnose(config: DiagnoseConfig, spec: TaskSpec, set_art: Artifact, sf_art:
             bar.advance(evaluate)
         metrics |= shaping_offline(spec, tab, replay, reference, solved["embodied"],
                                    proto_groups, config)
+        split_gen = torch.Generator().manual_seed(int(episode_seed(config.seed, 6, 0)))
+        metrics |= split_offline(spec, tab, replay, reference, solved["embodied"],
+                                 proto_groups, len(prototypes), split_gen, config)
     seconds["evaluate"] = time.perf_counter() - t0 - sum(seconds.values())
     metrics = {k: round(v, 6) if isinstance(v, float) else v for k, v in metrics.items()}
     metrics["iterations"] = {name: s.iterations for name, s in solved.items()}

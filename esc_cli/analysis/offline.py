@@ -218,6 +218,55 @@ def shaping_offline(spec: TaskSpec, tab: Tabular, replay: Replay, reference: Sol
     return out
 
 
+def split_groups(groups: torch.Tensor, n_groups: int, tab: Tabular,
+                 pair_values: torch.Tensor) -> torch.Tensor:
+    """Each group split in two at the median of its seen pairs' ``pair_values`` (S * 6,):
+    a seen pair above its group's median moves to group ``n_groups + g``; unseen pairs, and
+    every pair of a group whose seen values are all equal, stay. Returns (S, 6) groups
+    numbered below 2 * n_groups."""
+    flat = groups.reshape(-1)  # (P,)
+    seen = torch.nonzero(tab.pair_counts > 0).flatten()  # (P',)
+    g, v = flat[seen].numpy(), pair_values[seen].numpy()
+    order = np.lexsort((v, g))  # by group, then value
+    g_sorted, v_sorted = g[order], v[order]
+    starts = np.flatnonzero(np.r_[True, g_sorted[1:] != g_sorted[:-1]])
+    sizes = np.diff(np.r_[starts, len(g_sorted)])
+    medians = np.full(n_groups, np.inf)
+    medians[g_sorted[starts]] = v_sorted[starts + (sizes - 1) // 2]  # the lower median
+    above = torch.from_numpy(v > medians[g])
+    out = flat.clone()
+    out[seen[above]] = flat[seen[above]] + n_groups
+    return out.view_as(groups)
+
+
+def split_offline(spec: TaskSpec, tab: Tabular, replay: Replay, reference: Solved,
+                  embodied: Solved, groups: torch.Tensor, n_groups: int,
+                  generator: torch.Generator, config) -> dict:
+    """Splitting the set's prototypes where their V_proj targets disagree (a variant of
+    ours, screened offline): each prototype split once at the median of its pairs' mean
+    V_proj target (r + gamma max_a' Q(x', a') under offline Algorithm 2), then Algorithm 2
+    again on the finer groups; beside a random split of the same groups (as many groups,
+    knowing no value) and the ceiling, a split at the median of Q*(x, a)."""
+    targets = tab.transition_values(embodied.q)  # (T,) V_proj's targets at the fixed point
+    pair_targets = scatter_mean(tab.pair, targets, tab.pair_counts,
+                                torch.zeros(tab.n_pairs, dtype=torch.float64))
+    splits = {
+        "split": pair_targets,
+        "split_random": torch.rand(tab.n_pairs, generator=generator, dtype=torch.float64),
+        "split_oracle": reference.q.reshape(-1),
+    }
+    values = tab.transition_values(reference.q)  # (T,) for the explained share
+    out = {}
+    for name, pair_values in splits.items():
+        finer = split_groups(groups, n_groups, tab, pair_values)
+        solved = tab.algorithm2(finer, 2 * n_groups)
+        out[f"offline_success_{name}"] = round(greedy_success(
+            spec, solved.q, replay, config.episodes, config.seed), 6)
+        out[f"value_r2_{name}"] = round(explained_share(values, finer.reshape(-1)[tab.pair]), 6)
+        out[f"groups_hit_{name}"] = int(torch.unique(finer.reshape(-1)[tab.pair]).numel())
+    return out
+
+
 def explained_share(values: torch.Tensor, groups: torch.Tensor) -> float:
     """Between-group share of the variance of ``values`` (T,) grouped by ``groups`` (T,):
     1 - sum (v - group mean)^2 / sum (v - mean)^2; 0 if the values do not vary."""
