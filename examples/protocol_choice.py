@@ -39,7 +39,7 @@ def main() -> None:
     print("|---|" + "---|" * len(tasks))
     chosen, unscreened = [], []
     for option in options:
-        cells = []
+        cells, judged = [], []
         for entry in tasks.values():
             arm = entry["arms"].get(option)
             if arm is None or "paper" not in entry["arms"]:
@@ -47,10 +47,10 @@ def main() -> None:
             elif "auc_vs_dqn" not in arm:
                 cells.append("report predates the AUC verdict: report again")
             else:
-                cells.append(f"{judge(arm)} (final {arm['vs_dqn']}, AUC {arm['auc_vs_dqn']})")
+                judged.append(judge(arm))
+                cells.append(f"{judged[-1]} (final {arm['vs_dqn']}, AUC {arm['auc_vs_dqn']})")
         print(f"| `{option}` | " + " | ".join(cells) + " |")
-        judged = [c.split(" ")[0] for c in cells]
-        if "not" in judged or "report" in judged:
+        if len(judged) < len(tasks):
             unscreened.append(option)
         if "helpful" in judged and "harmful" not in judged:
             chosen.append(option)

@@ -317,7 +317,7 @@ def _diagnose(config: DiagnoseConfig, spec: TaskSpec, set_art: Artifact, sf_art:
         metrics |= shaping_offline(spec, tab, replay, reference, solved["embodied"],
                                    proto_groups, config)
         split_gen = torch.Generator().manual_seed(int(episode_seed(config.seed, 6, 0)))
-        metrics |= split_offline(spec, tab, replay, reference, solved["embodied"],
+        metrics |= split_offline(spec, tab, replay, reference, values, solved["embodied"],
                                  proto_groups, len(prototypes), split_gen, config)
     seconds["evaluate"] = time.perf_counter() - t0 - sum(seconds.values())
     metrics = {k: round(v, 6) if isinstance(v, float) else v for k, v in metrics.items()}

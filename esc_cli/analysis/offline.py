@@ -240,13 +240,14 @@ def split_groups(groups: torch.Tensor, n_groups: int, tab: Tabular,
 
 
 def split_offline(spec: TaskSpec, tab: Tabular, replay: Replay, reference: Solved,
-                  embodied: Solved, groups: torch.Tensor, n_groups: int,
-                  generator: torch.Generator, config) -> dict:
+                  values: torch.Tensor, embodied: Solved, groups: torch.Tensor,
+                  n_groups: int, generator: torch.Generator, config) -> dict:
     """Splitting the set's prototypes where their V_proj targets disagree (a variant of
     ours, screened offline): each prototype split once at the median of its pairs' mean
     V_proj target (r + gamma max_a' Q(x', a') under offline Algorithm 2), then Algorithm 2
     again on the finer groups; beside a random split of the same groups (as many groups,
-    knowing no value) and the ceiling, a split at the median of Q*(x, a)."""
+    knowing no value) and the ceiling, a split at the median of Q*(x, a). ``values`` (T,)
+    are the transitions' reference values, for the explained share."""
     targets = tab.transition_values(embodied.q)  # (T,) V_proj's targets at the fixed point
     pair_targets = scatter_mean(tab.pair, targets, tab.pair_counts,
                                 torch.zeros(tab.n_pairs, dtype=torch.float64))
@@ -255,15 +256,15 @@ def split_offline(spec: TaskSpec, tab: Tabular, replay: Replay, reference: Solve
         "split_random": torch.rand(tab.n_pairs, generator=generator, dtype=torch.float64),
         "split_oracle": reference.q.reshape(-1),
     }
-    values = tab.transition_values(reference.q)  # (T,) for the explained share
     out = {}
     for name, pair_values in splits.items():
         finer = split_groups(groups, n_groups, tab, pair_values)
         solved = tab.algorithm2(finer, 2 * n_groups)
+        taken = finer.reshape(-1)[tab.pair]  # (T,) each transition's finer group
         out[f"offline_success_{name}"] = round(greedy_success(
             spec, solved.q, replay, config.episodes, config.seed), 6)
-        out[f"value_r2_{name}"] = round(explained_share(values, finer.reshape(-1)[tab.pair]), 6)
-        out[f"groups_hit_{name}"] = int(torch.unique(finer.reshape(-1)[tab.pair]).numel())
+        out[f"value_r2_{name}"] = round(explained_share(values, taken), 6)
+        out[f"groups_hit_{name}"] = int(torch.unique(taken).numel())
     return out
 
 
