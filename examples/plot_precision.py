@@ -6,6 +6,7 @@
     python examples/plot_precision.py
 """
 
+import argparse
 import csv
 
 import matplotlib
@@ -13,17 +14,28 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-fig, ax = plt.subplots(figsize=(6, 3.5))
-for name in ("fp32", "bf16"):
-    with open(f"docs/precision/{name}-curves.csv") as file:
-        rows = list(csv.DictReader(file))
-    step = [int(r["step"]) for r in rows]
-    ax.plot(step, [float(r["mean"]) for r in rows], label=f"dqn --precision {name}")
-    ax.fill_between(step, [float(r["ci_low"]) for r in rows],
-                    [float(r["ci_high"]) for r in rows], alpha=0.25)
-ax.set_xlabel("env steps per seed")
-ax.set_ylabel("greedy success rate")
-ax.set_title("put-near 6x6, 16 seeds, 95% bootstrap bands")
-ax.legend()
-fig.tight_layout()
-fig.savefig("docs/precision/curves.png", dpi=120)
+
+def plot(curves_dir: str, out: str) -> None:
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for name in ("fp32", "bf16"):
+        with open(f"{curves_dir}/{name}-curves.csv") as file:
+            rows = list(csv.DictReader(file))
+        step = [int(r["step"]) for r in rows]
+        ax.plot(step, [float(r["mean"]) for r in rows], label=f"dqn --precision {name}")
+        ax.fill_between(step, [float(r["ci_low"]) for r in rows],
+                        [float(r["ci_high"]) for r in rows], alpha=0.25)
+    ax.set_xlabel("env steps per seed")
+    ax.set_ylabel("greedy success rate")
+    ax.set_title("put-near 6x6, 16 seeds, 95% bootstrap bands")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out, dpi=120)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--curves", default="docs/precision",
+                        help="the folder holding fp32-curves.csv and bf16-curves.csv")
+    parser.add_argument("--out", default="docs/precision/curves.png")
+    args = parser.parse_args()
+    plot(args.curves, args.out)

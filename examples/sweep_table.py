@@ -1,6 +1,6 @@
 """The README's sweep table from diagnosis artifacts: python examples/sweep_table.py DIR ..."""
 
-import sys
+import argparse
 
 from esc_cli.base.artifacts import open_artifact
 
@@ -26,4 +26,6 @@ def main(paths: list[str]) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("diagnoses", nargs="+", help="esc diagnose --out directories")
+    main(parser.parse_args().diagnoses)
