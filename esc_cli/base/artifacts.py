@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from esc_cli import __version__
+from esc_cli.base import writelock
 
 # Bump a kind's schema when the layout of what it stores changes.
 SCHEMAS: dict[str, int] = {"dataset": 1, "vae": 1, "sf": 1, "set": 1, "run": 1, "report": 1,
@@ -304,14 +305,23 @@ class ArtifactWriter:
         raise EscError(f"{out}: already holds {what}; choose another --out{hint}")
 
     def begin(self) -> Path:
-        """Create (or resume) the partial directory and return it."""
+        """Lock, create (or resume) the partial directory and return it; refused if another
+        live process is writing it (:mod:`esc_cli.base.writelock`)."""
         self._check_writable()
-        _OPEN_WRITERS.add(self)
-        if self.partial.exists():
-            mark = self._read_mark()
-            if mark.get("id") != self.id or self.force:
-                shutil.rmtree(self.partial)
-        self.partial.mkdir(parents=True, exist_ok=True)
+        try:
+            writelock.acquire(self.partial)
+        except writelock.LockedByAnother as held:
+            pid = f" (pid {held.pid})" if held.pid else ""
+            raise EscError(f"{self.out}: another esc process{pid} is writing it in "
+                           f"{self.partial}; wait for it to end, or stop it and run this "
+                           "command again to resume") from None
+        _OPEN_WRITERS.add(self)  # only once locked: a refused writer never removes anything
+        if self._read_mark().get("id") != self.id or self.force:
+            for entry in self.partial.iterdir():  # all but the lock this writer holds
+                if entry.is_dir():
+                    shutil.rmtree(entry)
+                elif entry.name != writelock.LOCK_NAME:
+                    entry.unlink()
         mark = {"id": self.id, "kind": self.kind}
         try:
             command = json.loads(os.environ.get(COMMAND_ENV) or "null")
@@ -373,7 +383,8 @@ class ArtifactWriter:
 
     def commit(self) -> Artifact:
         """Write the manifest last and rename the partial directory into place."""
-        (self.partial / PARTIAL_MARK).unlink(missing_ok=True)
+        for name in (PARTIAL_MARK, writelock.LOCK_NAME):  # held on until the rename
+            (self.partial / name).unlink(missing_ok=True)
         manifest = self.manifest()
         manifest["files"] = file_list(self.partial)
         manifest["bytes"] = dir_bytes(self.partial)
@@ -388,12 +399,14 @@ class ArtifactWriter:
             shutil.rmtree(trash, ignore_errors=True)
         else:
             os.replace(self.partial, self.out)
+        writelock.release(self.partial)
         _OPEN_WRITERS.discard(self)
         return Artifact(self.out, manifest)
 
     def abandon(self) -> None:
         """Remove the partial directory (for failures that leave nothing worth resuming)."""
         shutil.rmtree(self.partial, ignore_errors=True)
+        writelock.release(self.partial)
         _OPEN_WRITERS.discard(self)
 
     __hash__ = object.__hash__  # writers are tracked by identity in _OPEN_WRITERS

@@ -12,8 +12,10 @@ Where a study's runs live (:mod:`esc_cli.runners.studyfile` reads the file):
 
 A run's state is ``complete`` (kept, or a finished full run), ``partial`` (its partial
 directory holds this run's id: ``esc study run`` resumes it from its last checkpoint) or
-``missing``. A kept or full run whose id is not the one the file gives is refused: the
-file was edited, or the run belongs to another study.
+``missing``; a partial run that another live esc process is writing names it (``writer``,
+its pid), and ``esc study run`` leaves it to that process. A kept or full run whose id is
+not the one the file gives is refused: the file was edited, or the run belongs to another
+study.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from esc_cli.base.artifacts import MANIFEST, PARTIAL_MARK, Artifact, EscError, o
 from esc_cli.base.console import console
 from esc_cli.base.keep import keep_curves
 from esc_cli.base.raysession import check_backend, import_ray
+from esc_cli.base.writelock import holder
 from esc_cli.downstream.finetune import prepare_run
 from esc_cli.runners.scheduler import Job, run_local, run_ray
 from esc_cli.runners.studyfile import Cell, Study
@@ -47,10 +50,11 @@ class Row:
     cell: Cell
     state: str
     path: Path  # the complete run (kept or full), else where it will be kept
+    writer: int | None = None  # partial: the pid of the live process writing it, if any
 
     def as_json(self) -> dict:
         return {"task": self.cell.task, "arm": self.cell.arm, "id": self.cell.id,
-                "state": self.state, "path": str(self.path)}
+                "state": self.state, "path": str(self.path), "writer": self.writer}
 
 
 def _run_at(path: Path, cell: Cell, study: Study) -> Artifact | None:
@@ -78,10 +82,13 @@ def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
     return found
 
 
+def _partial(work: Path) -> Path:
+    return work.parent / f".{work.name}.partial"
+
+
 def _partial_id(work: Path) -> str | None:
     try:
-        return json.loads((work.parent / f".{work.name}.partial" / PARTIAL_MARK).read_text()
-                          ).get("id")
+        return json.loads((_partial(work) / PARTIAL_MARK).read_text()).get("id")
     except (OSError, ValueError):
         return None
 
@@ -94,8 +101,10 @@ def status(study: Study, only: list[str] | None = None) -> list[Row]:
         if run is not None:
             rows.append(Row(cell, "complete", run.path))
         else:
-            state = "partial" if _partial_id(cell.work) == cell.id else "missing"
-            rows.append(Row(cell, state, cell.kept))
+            if _partial_id(cell.work) == cell.id:
+                rows.append(Row(cell, "partial", cell.kept, holder(_partial(cell.work))))
+            else:
+                rows.append(Row(cell, "missing", cell.kept))
     return rows
 
 
@@ -147,8 +156,9 @@ def grid_table(study: Study, rows: list[Row], remaining: dict[str, float] | None
         table.add_column("estimate", justify="right")
     for row in rows:
         style = STATE_STYLE[row.state]
+        writing = "" if row.writer is None else f" (pid {row.writer or '?'} writing)"
         cells = [row.cell.task, row.cell.arm, row.cell.id[:12],
-                 f"[{style}]{row.state}[/{style}]", str(row.path)]
+                 f"[{style}]{row.state}{writing}[/{style}]", str(row.path)]
         if remaining is not None:
             left = remaining.get(row.cell.key)
             cells.append("-" if left is None else _duration(left))
@@ -170,7 +180,10 @@ def run(study: Study, backend: str = "local", address: str | None = None, worker
     if workers < 1:
         raise EscError(f"--workers {workers}: must be at least 1")
     rows = status(study, only)
-    todo = [row for row in rows if row.state != "complete"]
+    todo = [row for row in rows if row.state != "complete" and row.writer is None]
+    if busy := [row for row in rows if row.writer is not None]:
+        console.print(f"study {study.name}: left to the esc processes writing them: " + ", ".join(
+            f"{row.cell.key} (pid {row.writer or '?'})" for row in busy), highlight=False)
     if dry_run:
         remaining = estimates(rows)
         print_grid(study, rows, remaining)
@@ -187,7 +200,8 @@ def run(study: Study, backend: str = "local", address: str | None = None, worker
         if row.state == "complete" and row.path == row.cell.work:
             keep_curves(row.cell.work, row.cell.kept)
     if not todo:
-        console.print(f"study {study.name}: every run is complete; nothing to do")
+        what = "every other run" if busy else "every run"
+        console.print(f"study {study.name}: {what} is complete; nothing to do")
         return status(study, only)
     if backend == "ray":
         import_ray()
