@@ -1,8 +1,10 @@
 """Every Python script under examples/ answers --help (exit 0, a usage line) without doing
-any work, so a user can find out what it takes before running it."""
+any work, so a user can find out what it takes before running it; run in-process as
+``python SCRIPT --help`` would run it (``runpy``, ``__main__``)."""
 
 from __future__ import annotations
 
+import runpy
 import subprocess
 import sys
 from pathlib import Path
@@ -12,12 +14,23 @@ import pytest
 EXAMPLES = sorted((Path(__file__).parent.parent / "examples").glob("*.py"))
 
 
+def run_script(script: Path, *args: str) -> int:
+    """Run ``script`` as ``__main__`` with ``args``; its exit code (0 if it returns)."""
+    argv = sys.argv
+    sys.argv = [str(script), *args]
+    try:
+        runpy.run_path(str(script), run_name="__main__")
+    except SystemExit as end:
+        return end.code if isinstance(end.code, int) else (0 if end.code is None else 1)
+    finally:
+        sys.argv = argv
+    return 0
+
+
 @pytest.mark.parametrize("script", EXAMPLES, ids=lambda p: p.name)
-def test_an_example_answers_help(script):
-    done = subprocess.run([sys.executable, str(script), "--help"], capture_output=True,
-                          text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
-    assert "usage" in done.stdout.lower(), done.stdout
+def test_an_example_answers_help(script, capsys):
+    assert run_script(script, "--help") == 0
+    assert "usage" in capsys.readouterr().out.lower()
 
 
 def test_ship_pretrained_names_what_is_missing(tmp_path):

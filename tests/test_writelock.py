@@ -15,10 +15,11 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from test_study import esc
+from typer.testing import CliRunner
 
 from esc_cli.base.artifacts import ArtifactWriter, EscError, verify_one
 from esc_cli.base.writelock import LOCK_NAME, holder
+from esc_cli.cli import app
 from esc_cli.runners.studyfile import load_study
 
 CONFIG = {"what": "a lock test"}
@@ -108,16 +109,17 @@ def test_finetune_into_a_partial_being_written_is_one_line_exit_2(tmp_path, hold
     holding(out, mark_id="0" * 64)
     partial = tmp_path / ".run.partial"
     before = {p.name: p.read_bytes() for p in partial.iterdir()}
-    done = esc("finetune", "--task", "goal", "--method", "random", "--seeds", "1", "--steps",
-               "200", "--eval-every", "100", "--eval-episodes", "1", "--out", out,
-               cwd=tmp_path, check=False)
-    assert done.returncode == 2, done.stdout + done.stderr
-    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    done = CliRunner().invoke(app, ["finetune", "--task", "goal", "--method", "random",
+                                    "--seeds", "1", "--steps", "200", "--eval-every", "100",
+                                    "--eval-episodes", "1", "--out", str(out)],
+                              env={"COLUMNS": "300"})
+    assert done.exit_code == 2, done.output
+    lines = [line for line in done.output.splitlines() if line.strip()]
     assert len(lines) == 1 and "another esc process" in lines[0] and "Traceback" not in lines[0]
     assert {p.name: p.read_bytes() for p in partial.iterdir()} == before and not out.exists()
 
 
-def test_study_leaves_a_run_being_written_to_its_writer(tmp_path, holding):
+def test_study_leaves_a_run_being_written_to_its_writer(tmp_path, holding, monkeypatch):
     file = tmp_path / "locked.toml"
     file.write_text(textwrap.dedent("""
         name = "locked"
@@ -133,11 +135,17 @@ def test_study_leaves_a_run_being_written_to_its_writer(tmp_path, holding):
     """))
     cell = next(c for c in load_study(file).select(None) if c.task == "goal")
     proc = holding(cell.work, mark_id=cell.id)
-    runs = json.loads(esc("study", "status", file, "--json", cwd=tmp_path).stdout)["runs"]
+    monkeypatch.chdir(tmp_path)  # the study's work directory is relative to where it runs
+
+    def study(*args: str) -> str:
+        result = CliRunner().invoke(app, ["study", *args, str(file)], env={"COLUMNS": "200"})
+        assert result.exit_code == 0, result.output
+        return result.output
+
+    runs = json.loads(study("status", "--json"))["runs"]
     assert {r["task"]: (r["state"], r["writer"]) for r in runs} == {
         "goal": ("partial", proc.pid), "pickup-grey-box": ("missing", None)}
-    done = esc("study", "run", file, cwd=tmp_path)
-    assert f"goal/random (pid {proc.pid})" in " ".join((done.stdout + done.stderr).split())
-    runs = json.loads(esc("study", "status", file, "--json", cwd=tmp_path).stdout)["runs"]
+    assert f"goal/random (pid {proc.pid})" in " ".join(study("run").split())
+    runs = json.loads(study("status", "--json"))["runs"]
     assert {r["task"]: r["state"] for r in runs} == {"goal": "partial",
                                                       "pickup-grey-box": "complete"}
