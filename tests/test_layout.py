@@ -4,6 +4,7 @@ module imports on its own (in a fresh interpreter)."""
 from __future__ import annotations
 
 import ast
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -62,8 +63,7 @@ def test_no_import_circle():
             pytest.fail("import circle: " + " -> ".join(cycle))
 
 
-# one module per stage and runner (a fresh interpreter each costs ~2 s of torch's import, so
-# not all of them); each pulls in everything below it
+# one module per stage and runner; each pulls in everything below it
 ON_THEIR_OWN = ("esc_cli.base.artifacts", "esc_cli.pretrain.collect", "esc_cli.pretrain.vae",
                 "esc_cli.pretrain.sf", "esc_cli.pretrain.embodied_set",
                 "esc_cli.analysis.diagnose", "esc_cli.downstream.finetune",
@@ -75,22 +75,58 @@ ON_THEIR_OWN = ("esc_cli.base.artifacts", "esc_cli.pretrain.collect", "esc_cli.p
 LAYER_PACKAGES = ("esc_cli.base", "esc_cli.pretrain", "esc_cli.downstream", "esc_cli.analysis",
                   "esc_cli.runners", "esc_cli.interop")
 
+# One interpreter imports the third-party packages once (torch alone costs ~2 s), then forks
+# a child per check, which imports its esc modules into a process where no esc_cli module
+# is loaded yet: each check is an import "on its own" as far as esc is concerned, for the
+# price of a fork. A child prints its traceback to a file named after the check.
+FORKED_IMPORTS = """
+import importlib, json, os, sys, traceback
+import gymnasium, matplotlib, minigrid, numpy, rich, scipy, sklearn, torch, typer, zarr
+checks, errors = json.loads(sys.argv[1]), sys.argv[2]
+codes = {}
+for label, names in checks.items():
+    pid = os.fork()
+    if pid == 0:
+        try:
+            for name in names:
+                importlib.import_module(name)
+        except BaseException:
+            with open(os.path.join(errors, label), "w") as file:
+                traceback.print_exc(file=file)
+            os._exit(1)
+        os._exit(0)
+    codes[label] = os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1])
+print(json.dumps(codes))
+"""
+
+
+@pytest.fixture(scope="module")
+def imported_on_their_own(tmp_path_factory) -> dict[str, tuple[int, str]]:
+    """Each check's exit code and traceback: every layer package with all its modules, and
+    every module of ON_THEIR_OWN, each imported in a process with no esc module loaded."""
+    checks = {name: [name, *[m for m in modules() if m.startswith(name + ".")]]
+              for name in LAYER_PACKAGES} | {name: [name] for name in ON_THEIR_OWN}
+    errors = tmp_path_factory.mktemp("import-errors")
+    result = subprocess.run([sys.executable, "-c", FORKED_IMPORTS, json.dumps(checks),
+                             str(errors)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-2000:]
+    codes = json.loads(result.stdout.splitlines()[-1])
+    return {label: (code, (errors / label).read_text() if (errors / label).exists() else "")
+            for label, code in codes.items()}
+
 
 @pytest.mark.parametrize("name", LAYER_PACKAGES)
-def test_each_layer_package_imports_on_its_own(name):
-    """Each layer's folder, and every module in it, imports in a fresh interpreter."""
-    inside = [m for m in modules() if m.startswith(name + ".")]
-    assert inside, name
-    code = "; ".join(f"import {m}" for m in [name, *inside])
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr[-2000:]
+def test_each_layer_package_imports_on_its_own(name, imported_on_their_own):
+    """Each layer's folder, and every module in it, imports with no esc module loaded."""
+    assert [m for m in modules() if m.startswith(name + ".")], name
+    code, error = imported_on_their_own[name]
+    assert code == 0, error[-2000:]
 
 
 @pytest.mark.parametrize("name", ON_THEIR_OWN)
-def test_each_stage_imports_on_its_own(name):
-    result = subprocess.run([sys.executable, "-c", f"import {name}"], capture_output=True,
-                            text=True)
-    assert result.returncode == 0, result.stderr[-2000:]
+def test_each_stage_imports_on_its_own(name, imported_on_their_own):
+    code, error = imported_on_their_own[name]
+    assert code == 0, error[-2000:]
 
 
 # The layers of docs/architecture.md, lowest first; interop sits beside downstream (it may
