@@ -7,7 +7,9 @@ candidate protocol. Reads only dqn's rows; `paper` is the study's `dqn` label.
 
 An option is helpful on a task if its row is ahead of `paper` on final success or on AUC,
 harmful if behind on either; the candidate takes every option helpful on at least one task
-and harmful on none. A task where a row is missing is listed as not screened yet.
+and harmful on none. A task where a row is missing is listed as not screened yet. Arms
+named ``combined...`` are combination rows (step 3 of the rule), not options: each is
+listed with its verdicts against `paper` and against random.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import json
 from pathlib import Path
 
 NOT_OPTIONS = ("random", "paper")  # the floor and the reference, not one-change rows
+COMBINED = "combined"  # the prefix of a combination row's arm name
 
 
 def judge(arm: dict) -> str:
@@ -33,8 +36,9 @@ def main() -> None:
     args = parser.parse_args()
     study = json.loads(args.study_json.read_text())
     tasks = study["tasks"]
-    options = sorted({arm for t in tasks.values() for arm in [*t["arms"], *t["missing"]]}
-                     - set(NOT_OPTIONS))
+    arms = {arm for t in tasks.values() for arm in [*t["arms"], *t["missing"]]}
+    combined = sorted(arm for arm in arms if arm.startswith(COMBINED))
+    options = sorted(arms - set(NOT_OPTIONS) - set(combined))
     print("| option | " + " | ".join(tasks) + " |")
     print("|---|" + "---|" * len(tasks))
     chosen, unscreened = [], []
@@ -58,6 +62,14 @@ def main() -> None:
     print("candidate so far: eps 0.05" + "".join(f" + {o}" for o in chosen))
     if unscreened:
         print(f"not screened on every task yet: {', '.join(unscreened)}")
+    for row in combined:
+        cells = []
+        for name, entry in tasks.items():
+            arm = entry["arms"].get(row)
+            cells.append(f"{name}: not run yet" if arm is None else
+                         f"{name}: final {arm.get('vs_dqn')}, AUC {arm.get('auc_vs_dqn')} "
+                         f"against paper; {arm.get('vs_random')} against random")
+        print(f"combination `{row}`: " + "; ".join(cells))
 
 
 if __name__ == "__main__":

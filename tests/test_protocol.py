@@ -404,7 +404,9 @@ def test_the_screens_rule_picks_options_helpful_somewhere_and_harmful_nowhere(tm
         "a": {"arms": {"paper": {}, "random": {}, "good": arm(nd, "ahead"),
                        "mixed": arm("ahead", nd), "flat": arm(nd, nd)}, "missing": ["late"]},
         "b": {"arms": {"paper": {}, "good": arm(nd, nd), "mixed": arm(nd, "behind"),
-                       "flat": arm(nd, nd), "late": arm("ahead", "ahead")}, "missing": []}}}
+                       "flat": arm(nd, nd), "late": arm("ahead", "ahead"),
+                       "combined_x": {**arm("ahead", "ahead"), "vs_random": "ahead"}},
+              "missing": []}}}
     file = tmp_path / "study.json"
     file.write_text(json.dumps(study))
     out = subprocess.run([sys.executable, str(ROOT / "examples/protocol_choice.py"), str(file)],
@@ -413,3 +415,6 @@ def test_the_screens_rule_picks_options_helpful_somewhere_and_harmful_nowhere(tm
     assert "| `mixed` | helpful (final ahead, AUC not distinguishable) | harmful" in out
     assert "| `late` | not screened yet | helpful" in out
     assert "not screened on every task yet: late" in out
+    assert "combined_x" not in out.split("candidate so far")[0]  # not an option
+    assert ("combination `combined_x`: a: not run yet; b: final ahead, AUC ahead against "
+            "paper; ahead against random") in out
