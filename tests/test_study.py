@@ -5,6 +5,7 @@ runs and report the committed numbers."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -69,7 +70,11 @@ def esc(*args, cwd: Path, check: bool = True) -> subprocess.CompletedProcess:
 
 
 def states(file: Path, cwd: Path) -> dict[str, str]:
-    runs = json.loads(esc("study", "status", file, "--json", cwd=cwd).stdout)["runs"]
+    """Each run's state, from ``esc study status --json`` run in-process in ``cwd``."""
+    with contextlib.chdir(cwd):
+        result = CliRunner().invoke(app, ["study", "status", str(file), "--json"])
+    assert result.exit_code == 0, result.output
+    runs = json.loads(result.output)["runs"]
     assert all(set(r) >= {"task", "arm", "id", "state"} for r in runs)
     return {f"{r['task']}/{r['arm']}": r["state"] for r in runs}
 
