@@ -194,7 +194,7 @@ def open_artifact(path: Path | str, kind: str | None = None) -> Artifact:
         raise EscError(f"{path}: is a file, not an artifact directory; pass {want}")
     manifest = read_manifest(path)
     if manifest is None:
-        partial = "an unfinished stage (rerun it to finish)" if _partial_dir(path).exists() else (
+        partial = "an unfinished stage (rerun it to finish)" if partial_dir(path).exists() else (
             "not an artifact"
         )
         raise EscError(f"{path}: has no manifest.json, so it is {partial}; pass {want}")
@@ -250,7 +250,7 @@ def check_intact(path: Path, manifest: dict) -> None:
         raise damaged(path, problem, REBUILD.get(manifest["kind"], "build it again"))
 
 
-def _partial_dir(out: Path) -> Path:
+def partial_dir(out: Path) -> Path:
     return out.parent / f".{out.name}.partial"
 
 
@@ -272,7 +272,7 @@ class ArtifactWriter:
     def __post_init__(self) -> None:
         self.id = artifact_id(self.kind, self.config, {k: a.id for k, a in self.inputs.items()})
         self.out = Path(self.out) if self.out is not None else default_out(self.kind, self.id)
-        self.partial = _partial_dir(self.out)
+        self.partial = partial_dir(self.out)
         self.metrics: dict = {}
         self.shapes: dict = {}
         self.dtypes: dict = {}

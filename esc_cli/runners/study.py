@@ -27,7 +27,14 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from esc_cli.base.artifacts import MANIFEST, PARTIAL_MARK, Artifact, EscError, open_artifact
+from esc_cli.base.artifacts import (
+    MANIFEST,
+    PARTIAL_MARK,
+    Artifact,
+    EscError,
+    open_artifact,
+    partial_dir,
+)
 from esc_cli.base.console import console
 from esc_cli.base.keep import keep_curves
 from esc_cli.base.raysession import check_backend, import_ray
@@ -82,13 +89,9 @@ def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
     return found
 
 
-def _partial(work: Path) -> Path:
-    return work.parent / f".{work.name}.partial"
-
-
 def _partial_id(work: Path) -> str | None:
     try:
-        return json.loads((_partial(work) / PARTIAL_MARK).read_text()).get("id")
+        return json.loads((partial_dir(work) / PARTIAL_MARK).read_text()).get("id")
     except (OSError, ValueError):
         return None
 
@@ -100,11 +103,10 @@ def status(study: Study, only: list[str] | None = None) -> list[Row]:
         run = _run_at(cell.kept, cell, study) or _run_at(cell.work, cell, study)
         if run is not None:
             rows.append(Row(cell, "complete", run.path))
+        elif _partial_id(cell.work) == cell.id:
+            rows.append(Row(cell, "partial", cell.kept, holder(partial_dir(cell.work))))
         else:
-            if _partial_id(cell.work) == cell.id:
-                rows.append(Row(cell, "partial", cell.kept, holder(_partial(cell.work))))
-            else:
-                rows.append(Row(cell, "missing", cell.kept))
+            rows.append(Row(cell, "missing", cell.kept))
     return rows
 
 
