@@ -270,6 +270,9 @@ def test_runs_of_one_method_on_disjoint_seeds_are_pooled(tmp_path):
     assert s["seeds"] == 4 and s["final_success"] == 0.5 and s["auc"] == 0.3125
     assert s["runs"] == sorted([first.id, second.id])
     assert sorted(open_artifact(out).inputs) == ["run:dqn:0", "run:dqn:1"]
+    _, methods = stage.load_runs([second.path, first.path])  # pooled in seed order
+    assert methods["dqn"].seeds.tolist() == [0, 1, 2, 3]
+    assert methods["dqn"].success[:, 1].tolist() == [0.5, 0.5, 0, 0]
 
 
 def test_ablation_runs_are_their_own_group_compared_with_algorithm_2(tmp_path, runs):

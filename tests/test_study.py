@@ -19,7 +19,7 @@ import pytest
 from test_signals import descendants, wait_for  # noqa: E402 (the same helpers)
 from typer.testing import CliRunner
 
-from esc_cli.base.artifacts import open_artifact, verify_one
+from esc_cli.base.artifacts import PARTIAL_MARK, open_artifact, partial_dir, verify_one
 from esc_cli.cli import app
 from esc_cli.downstream.finetune import KNOWN_METHODS, FinetuneConfig, prepare_run
 from esc_cli.runners.studyfile import input_ids, load_study
@@ -266,6 +266,59 @@ def test_only_runs_the_runs_named(tiny_set, tmp_path):
     assert bad.returncode == 2 and "--only goal/dqn: no such run" in bad.stderr
 
 
+def test_an_arm_in_shards_is_the_same_experiment_as_its_whole_run(tiny_set, tmp_path):
+    """shards = 2: two runs of one seed each, kept under the arm's directory, reported as one
+    arm with the whole run's numbers; adding shards to a complete arm keeps it complete."""
+    text = smoke_study(tiny_set.path, steps=200).replace("eval_every = 500",
+                                                          "eval_every = 100")
+    whole_file = write_study(tmp_path / "whole", text)
+    sharded_file = write_study(tmp_path / "sharded", text.replace(
+        '[arms.dqn]\nmethod = "dqn"', '[arms.dqn]\nmethod = "dqn"\nshards = 2'))
+    assert states(sharded_file, sharded_file.parent) == {
+        "put-near/dqn": "missing", "put-near/dqn-embodied": "missing"}
+    parts = json.loads(esc("study", "status", sharded_file, "--json",
+                           cwd=sharded_file.parent).stdout)["runs"]
+    assert [(r["arm"], r["part"]) for r in parts] == [
+        ("dqn", "seeds-0-0"), ("dqn", "seeds-1-1"), ("dqn-embodied", "")]
+    # a whole run begun before shards were added is resumed whole, not split
+    with contextlib.chdir(sharded_file.parent):
+        dqn = next(c for c in load_study(sharded_file).cells if c.arm == "dqn")
+        marker = partial_dir(dqn.work) / PARTIAL_MARK
+        marker.parent.mkdir(parents=True)
+        marker.write_text(json.dumps({"id": dqn.id}))
+        assert states(sharded_file, sharded_file.parent)["put-near/dqn"] == "partial"
+        shutil.rmtree(marker.parent)
+    one = json.loads(esc("study", "status", sharded_file, "--json", "--only",
+                         "put-near/dqn/seeds-1-1", cwd=sharded_file.parent).stdout)["runs"]
+    assert [(r["arm"], r["part"]) for r in one] == [("dqn", "seeds-1-1")]
+    for file in (whole_file, sharded_file):
+        esc("study", "run", file, "--workers", "2", "--no-tensorboard", cwd=file.parent)
+    kept = sharded_file.parent / "kept" / "runs" / "put-near" / "dqn"
+    assert sorted(p.name for p in kept.iterdir()) == ["seeds-0-0", "seeds-1-1"]
+    assert [open_artifact(kept / p).config["seeds"] for p in ("seeds-0-0", "seeds-1-1")] == [1, 1]
+    whole_curve = list(csv.DictReader((whole_file.parent / "kept" / "runs" / "put-near" / "dqn"
+                                       / "curves.csv").open()))
+    shard_curves = [row for part in ("seeds-0-0", "seeds-1-1")
+                    for row in csv.DictReader((kept / part / "curves.csv").open())]
+    assert sorted(shard_curves, key=lambda r: (int(r["step"]), int(r["seed"]))) == sorted(
+        whole_curve, key=lambda r: (int(r["step"]), int(r["seed"])))
+    summaries = {}
+    for file in (whole_file, sharded_file):
+        with contextlib.chdir(file.parent):
+            result = CliRunner().invoke(app, ["study", "report", str(file), "--min-seeds", "2"])
+        assert result.exit_code == 0, result.output
+        arms = json.loads((file.parent / "kept" / "study.json").read_text())["tasks"][
+            "put-near"]["arms"]
+        summaries[file.parent.name] = {arm: {k: v for k, v in a.items() if k != "label"}
+                                       for arm, a in arms.items()}
+    assert summaries["sharded"] == summaries["whole"]
+    # shards added to an arm whose whole run is complete: complete as it is, nothing to run
+    whole_file.write_text(whole_file.read_text().replace(
+        '[arms.dqn]\nmethod = "dqn"', '[arms.dqn]\nmethod = "dqn"\nshards = 2'))
+    assert states(whole_file, whole_file.parent) == {"put-near/dqn": "complete",
+                                                     "put-near/dqn-embodied": "complete"}
+
+
 # -- bad input: one line, exit 2, nothing started or written -------------------------------------
 BAD = {
     "unknown task": ("[tasks.put-near]", "[tasks.gaol]", "tasks.gaol", "gaol: unknown task"),
@@ -281,6 +334,9 @@ BAD = {
     "an unknown arm key": ('[arms.dqn]\nmethod = "dqn"', '[arms.dqn]\nmethod = "dqn"\n'
                            "stepz = 10", "arms.dqn: unknown key 'stepz'", None),
     "invalid TOML": ("seeds = 2", "seeds = = 2", "not valid TOML", "line 5"),
+    "shards that do not divide the seeds": ("seeds = 2", "seeds = 2\nshards = 3",
+                                            "put-near/dqn: shards = 3: must be at least 1 and "
+                                            "divide its 2 seeds", None),
     "a set that does not exist": ('dir = "kept"', 'dir = "kept"', "set: ", "no such directory"),
 }
 

@@ -4,12 +4,13 @@ Each run artifact (made by ``esc finetune``) holds ``curves.csv``: one row per s
 evaluation (``seed, step, success_rate, mean_return``). Runs are grouped by their method;
 a run of one of our ablations (a non-default ``ABLATIONS`` hyperparameter) is its own
 group, labelled ``method[name=value]``, so it is compared with Algorithm 2 like a
-baseline. Two different run artifacts of one group are pooled (their seeds are joined) when they
-are the same experiment on different seeds. For every method the seeds form a matrix
-``success (seeds, evals)``; its mean over seeds is the curve. :mod:`esc_cli.analysis.stats` gives
-the 95% bootstrap intervals over seeds (SciPy, BCa where defined) of the curve, the final
-success, the AUC and their IQMs, and the probability of improvement of dqn-embodied over
-each baseline; verdicts need ``min_seeds`` seeds per method.
+baseline. Two different run artifacts of one group are pooled (their seeds are joined, in
+seed order) when they are the same experiment on different seeds. For every method the
+seeds form a matrix ``success (seeds, evals)``; its mean over seeds is the curve.
+:mod:`esc_cli.analysis.stats` gives the 95% bootstrap intervals over seeds (SciPy, BCa
+where defined) of the curve, the final success, the AUC and their IQMs, and the
+probability of improvement of dqn-embodied over each baseline; verdicts need
+``min_seeds`` seeds per method.
 
 The report artifact holds ``curves.png``, ``profiles.png``, ``curves.csv``,
 ``summary.json`` and ``summary.md``. :func:`summary_markdown` turns a ``summary.json`` dict
@@ -201,6 +202,9 @@ def load_runs(paths: list[Path], eps: float | None = None
         pooled.runs.append(run)
         pooled.seeds = np.concatenate([pooled.seeds, seeds])
         pooled.success = np.concatenate([pooled.success, success])
+    for pooled in methods.values():  # by seed: runs of seeds 0-7 and 8-15 read as one of 0-15
+        order = np.argsort(pooled.seeds, kind="stable")
+        pooled.seeds, pooled.success = pooled.seeds[order], pooled.success[order]
     task = task_name(runs[0].config)
     return task, {m: methods[m] for m in sorted(methods, key=method_sort_key)}
 

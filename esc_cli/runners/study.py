@@ -13,9 +13,10 @@ Where a study's runs live (:mod:`esc_cli.runners.studyfile` reads the file):
 A run's state is ``complete`` (kept, or a finished full run), ``partial`` (its partial
 directory holds this run's id: ``esc study run`` resumes it from its last checkpoint) or
 ``missing``; a partial run that another live esc process is writing names it (``writer``,
-its pid), and ``esc study run`` leaves it to that process. A kept or full run whose id is
-not the one the file gives is refused: the file was edited, or the run belongs to another
-study.
+its pid), and ``esc study run`` leaves it to that process. A cell with ``shards`` whose
+whole run is neither complete nor partial is a row per shard (``task/arm/seeds-A-B``),
+each its own run. A kept or full run whose id is not the one the file gives is refused:
+the file was edited, or the run belongs to another study.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ from esc_cli.base.raysession import check_backend, import_ray
 from esc_cli.base.writelock import holder
 from esc_cli.downstream.finetune import prepare_run
 from esc_cli.runners.scheduler import Job, run_local, run_ray
-from esc_cli.runners.studyfile import Cell, Study
+from esc_cli.runners.studyfile import Cell, Study, picks
 
 STATES = ("complete", "partial", "missing")
 STATE_STYLE = {"complete": "green", "partial": "yellow", "missing": "red"}
@@ -60,8 +61,9 @@ class Row:
     writer: int | None = None  # partial: the pid of the live process writing it, if any
 
     def as_json(self) -> dict:
-        return {"task": self.cell.task, "arm": self.cell.arm, "id": self.cell.id,
-                "state": self.state, "path": str(self.path), "writer": self.writer}
+        return {"task": self.cell.task, "arm": self.cell.arm, "part": self.cell.part,
+                "id": self.cell.id, "state": self.state, "path": str(self.path),
+                "writer": self.writer}
 
 
 def _run_at(path: Path, cell: Cell, study: Study) -> Artifact | None:
@@ -97,17 +99,26 @@ def _partial_id(work: Path) -> str | None:
 
 
 def status(study: Study, only: list[str] | None = None) -> list[Row]:
-    """Each selected run's state, without running anything."""
+    """Each selected run's state, without running anything: a cell's whole run, or where it
+    has shards and its whole run is neither complete nor partial, a row per shard."""
     rows = []
     for cell in study.select(only):
-        run = _run_at(cell.kept, cell, study) or _run_at(cell.work, cell, study)
-        if run is not None:
-            rows.append(Row(cell, "complete", run.path))
-        elif _partial_id(cell.work) == cell.id:
-            rows.append(Row(cell, "partial", cell.kept, holder(partial_dir(cell.work))))
+        whole = _row(cell, study)
+        if cell.shards and whole.state == "missing":
+            rows += [_row(shard, study) for shard in cell.shards if picks(only, shard)]
         else:
-            rows.append(Row(cell, "missing", cell.kept))
+            rows.append(whole)
     return rows
+
+
+def _row(cell: Cell, study: Study) -> Row:
+    """One run's state: complete (kept or full), partial (resumable) or missing."""
+    run = _run_at(cell.kept, cell, study) or _run_at(cell.work, cell, study)
+    if run is not None:
+        return Row(cell, "complete", run.path)
+    if _partial_id(cell.work) == cell.id:
+        return Row(cell, "partial", cell.kept, holder(partial_dir(cell.work)))
+    return Row(cell, "missing", cell.kept)
 
 
 # -- the estimate ------------------------------------------------------------------------------
@@ -159,7 +170,8 @@ def grid_table(study: Study, rows: list[Row], remaining: dict[str, float] | None
     for row in rows:
         style = STATE_STYLE[row.state]
         writing = "" if row.writer is None else f" (pid {row.writer or '?'} writing)"
-        cells = [row.cell.task, row.cell.arm, row.cell.id[:12],
+        arm = row.cell.arm + (f" {row.cell.part}" if row.cell.part else "")
+        cells = [row.cell.task, arm, row.cell.id[:12],
                  f"[{style}]{row.state}{writing}[/{style}]", str(row.path)]
         if remaining is not None:
             left = remaining.get(row.cell.key)

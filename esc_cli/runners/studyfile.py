@@ -30,9 +30,9 @@ Keys (anything else is refused, named):
 - the run options, at the top level, in a task or in an arm (an arm's win over its task's,
   a task's over the top level's; ``hp`` tables merge the same way): ``seeds``, ``steps``,
   ``eval_every``, ``eval_episodes``, ``eval_epsilon`` (a number or a list), ``seed``,
-  ``precision``, ``protocol`` (expanded as ``esc finetune --protocol`` does) and ``hp``
-  (``--hp`` overrides; ``random``, which has no network, takes only its own arm's); an
-  option left out takes ``esc finetune``'s default;
+  ``precision``, ``protocol`` (expanded as ``esc finetune --protocol`` does), ``hp``
+  (``--hp`` overrides; ``random``, which has no network, takes only its own arm's) and
+  ``shards`` (below); an option left out takes ``esc finetune``'s default;
 - a task (``[tasks.NAME]``): ``id`` (a registered MiniGrid/BabyAI id; default NAME itself),
   ``room_size``, ``boxes``, ``max_episode_steps``, and the run options;
 - an arm (``[arms.NAME]``): ``method`` (required), ``tasks``, and the run options.
@@ -40,6 +40,14 @@ Keys (anything else is refused, named):
 Each (task, arm) resolves to the :class:`~esc_cli.downstream.finetune.FinetuneConfig` that
 ``esc finetune`` would build from the same options, and to its run id, read from the set's
 lineage without loading anything: the same file gives the same ids on any machine.
+
+``shards = K`` (default 1) lets a (task, arm) of S seeds be trained as K runs of S / K
+consecutive seeds each (its *shards*, ``seeds-A-B`` under the cell's directories), so a run
+too long for one sitting is done in pieces that each fit. A seed's curve does not depend
+on which seeds train beside it, and ``esc eval`` pools runs of one config on disjoint seeds,
+so the cell's report is the same experiment either way. The cell is complete when its whole
+run is there (one run of S seeds: the layout of ``shards = 1``, so adding ``shards`` to an
+arm keeps what is already complete) or when all K shards are; status lists the shards.
 
 A program may run a study on pieces of its own (``esc pipeline`` runs its scale's study,
 ``studies/pipeline-<scale>.toml``, on the set it has just built): :func:`load_study`'s
@@ -54,7 +62,7 @@ import fnmatch
 import os
 import re
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from esc_cli.analysis.runlabels import run_label
@@ -67,7 +75,7 @@ from esc_cli.downstream.tasks import resolve_task
 WORK_ROOT = Path("artifacts") / "studies"  # full runs (with weights), while they run
 RUN_OPTIONS = {"seeds": int, "steps": int, "eval_every": int, "eval_episodes": int,
                "eval_epsilon": "epsilons", "seed": int, "precision": str, "protocol": str,
-               "hp": dict}
+               "hp": dict, "shards": int}
 TASK_OPTIONS = {"id": str, "room_size": int, "boxes": int, "max_episode_steps": int}
 TOP_KEYS = {"name": str, "set": str, "dir": str, "runs": str, "reports": str, "tasks": dict,
             "arms": dict, **RUN_OPTIONS}
@@ -93,10 +101,13 @@ class Cell:
     set_path: Path | None
     kept: Path  # where the finished run is kept without its weights
     work: Path  # where the full run trains (artifacts/studies/<name>/<task>/<arm>)
+    part: str = ""  # a shard's name (seeds-A-B); "" for the cell's whole run
+    shards: tuple[Cell, ...] = ()  # the cell's runs of a part of its seeds (shards > 1)
 
     @property
     def key(self) -> str:
-        return f"{self.task}/{self.arm}"
+        """task/arm, or task/arm/seeds-A-B for a shard: a run's name in the study."""
+        return f"{self.task}/{self.arm}" + (f"/{self.part}" if self.part else "")
 
 
 @dataclass(frozen=True)
@@ -117,7 +128,8 @@ class Study:
         return (out if out is not None else self.dir) / self.reports.format(task=task)
 
     def select(self, only: list[str] | None) -> list[Cell]:
-        """The cells ``--only TASK/ARM ...`` picks (shell patterns allowed: goal/*)."""
+        """The cells ``--only TASK/ARM ...`` picks (shell patterns allowed: goal/*), and
+        those with a shard that ``TASK/ARM/seeds-A-B`` names (:func:`picks` tells which)."""
         if not only:
             return list(self.cells)
         picked = []
@@ -125,12 +137,19 @@ class Study:
             if "/" not in pattern:
                 raise EscError(f"--only {pattern}: expected TASK/ARM, e.g. "
                                f"{self.cells[0].key}")
-            found = [c for c in self.cells if fnmatch.fnmatchcase(c.key, pattern)]
+            found = [c for c in self.cells if picks([pattern], c)
+                     or any(picks([pattern], shard) for shard in c.shards)]
             if not found:
                 raise EscError(f"--only {pattern}: no such run in {self.file}; its runs: "
                                f"{', '.join(c.key for c in self.cells)}")
             picked += [c for c in found if c not in picked]
         return [c for c in self.cells if c in picked]  # the file's order
+
+
+def picks(only: list[str] | None, cell: Cell) -> bool:
+    """Whether ``--only`` names this run: its key, or (a shard) its arm's ``task/arm``."""
+    keys = (cell.key, f"{cell.task}/{cell.arm}")
+    return not only or any(fnmatch.fnmatchcase(key, p) for p in only for key in keys)
 
 
 def load_study(file: Path, set_path: Path | None = None, dir: Path | None = None,
@@ -230,9 +249,13 @@ def _load(file: Path, set_path: Path | None, dir: Path | None, tasks_override: d
         for arm, arm_table in arms.items():
             if task not in arm_table.get("tasks", tasks):
                 continue
-            cell = _cell(data, task, task_table, arm, arm_table, set_art, set_pending, fail)
-            cell = Cell(task, arm, *cell, kept=study_dir / runs.format(task=task, arm=arm),
-                        work=work / task / arm)
+            kept, work_dir = study_dir / runs.format(task=task, arm=arm), work / task / arm
+            cell = Cell(task, arm, *_cell(data, task, task_table, arm, arm_table, set_art,
+                                           set_pending, fail), kept=kept, work=work_dir)
+            cell = replace(cell, shards=tuple(
+                Cell(task, arm, *part, kept=kept / name, work=work_dir / name, part=name)
+                for name, part in _shards(data, task, task_table, arm, arm_table, cell.config,
+                                          set_art, set_pending, fail)))
             label = run_label(cell.run_config)
             if label in labels:
                 raise fail(f"arms.{arm}", f"on {task}, its runs would be labelled {label}, as "
@@ -283,11 +306,34 @@ def _open_set(data: dict, arms: dict, root: Path, set_path: Path | None,
     return set_art
 
 
-def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
-          set_art: Artifact | None, set_pending: bool, fail) -> tuple:
-    """(config, run config, id, set path) of one (task, arm); no id (``""``) while the set
-    is still to be built."""
+def _shards(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
+            whole: FinetuneConfig, set_art: Artifact | None, set_pending: bool,
+            fail) -> list[tuple[str, tuple]]:
+    """(name, (config, run config, id, set path)) of each shard of a (task, arm) whose
+    ``shards`` is above 1: consecutive seeds, ``whole.seeds / shards`` each."""
     layers = (data, task_table, arm_table)
+    count = next((layer["shards"] for layer in reversed(layers) if "shards" in layer), 1)
+    if count < 1 or whole.seeds % count:
+        raise fail(f"{task}/{arm}", f"shards = {count}: must be at least 1 and divide its "
+                   f"{whole.seeds} seeds")
+    if count == 1:
+        return []
+    size = whole.seeds // count
+    parts = []
+    for k in range(count):
+        first = whole.seed + k * size
+        own = {"seed": first, "seeds": size}  # the shard's seeds win over every layer's
+        parts.append((f"seeds-{first}-{first + size - 1}",
+                      _cell(data, task, task_table, arm, arm_table, set_art, set_pending,
+                            fail, own)))
+    return parts
+
+
+def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
+          set_art: Artifact | None, set_pending: bool, fail, own: dict | None = None) -> tuple:
+    """(config, run config, id, set path) of one (task, arm), ``own`` options over the
+    file's (a shard's seeds); no id (``""``) while the set is still to be built."""
+    layers = (data, task_table, arm_table, own or {})
     options = {k: v for layer in layers for k, v in layer.items() if k in RUN_OPTIONS}
     method = arm_table["method"]
     # random has no network: the hp every arm shares (top level, task) are not its own

@@ -1,6 +1,7 @@
 """`esc study report`: ``esc eval``'s report per task, and one view across the tasks.
 
-Per task, the study's complete runs (kept and full alike) go through :func:`esc_cli.analysis.report.
+Per task, the study's complete runs (kept and full alike; an arm with shards once all of
+them are complete, pooled by eval) go through :func:`esc_cli.analysis.report.
 evaluate` into ``<dir>/<task>/`` (``reports`` in the study file moves it; ``--out DIR``:
 ``DIR/<task>/``); a report with the same id already there is reused. Across the tasks, into
 ``<dir>`` (or ``--out``):
@@ -57,9 +58,10 @@ def report(study: Study, out: Path | None = None, config: EvalConfig | None = No
     curves = {}
     for task in study.tasks:
         task_rows = [r for r in rows if r.cell.task == task]
-        done = [r for r in task_rows if r.state == "complete"]
-        entry = {"missing": [r.cell.arm for r in task_rows if r.state != "complete"],
-                 "arms": {}}
+        # an arm is reported once all its runs are complete (its whole run, or every shard)
+        missing = list(dict.fromkeys(r.cell.arm for r in task_rows if r.state != "complete"))
+        done = [r for r in task_rows if r.state == "complete" and r.cell.arm not in missing]
+        entry = {"missing": missing, "arms": {}}
         result["tasks"][task] = entry
         if not done:
             continue
