@@ -418,3 +418,34 @@ def test_the_screens_rule_picks_options_helpful_somewhere_and_harmful_nowhere(tm
     assert "combined_x" not in out.split("candidate so far")[0]  # not an option
     assert ("combination `combined_x`: a: not run yet; b: final ahead, AUC ahead against "
             "paper; ahead against random") in out
+
+
+def test_the_screens_rule_judges_a_combination_against_the_best_one_change_row(tmp_path):
+    """Step 3 with --runs: the combination (two shards, pooled) against the one-change row
+    with the highest final success, from the kept runs' per-seed curves."""
+    from test_eval import make_run
+
+    runs = tmp_path / "runs"
+    eps = {"eval_epsilon": 0.05}
+    finals = [0.40, 0.42, 0.44, 0.46, 0.48, 0.50, 0.52, 0.54]  # 8 seeds of the best row
+    make_run(runs / "t", "dqn", [[0.1, 0.2, 0.3, f] for f in finals], name="n_step3",
+             extra_config=eps)
+    make_run(runs / "t", "dqn", [[0.0, 0.0, 0.1, f - 0.3] for f in finals], name="flat",
+             extra_config=eps)
+    for first in (0, 4):  # the combination in two shards of 4 seeds, far ahead
+        make_run(runs / "t" / "combined_x", "dqn",
+                 [[0.5, 0.7, 0.9, 0.9 + f / 10] for f in finals[first:first + 4]],
+                 first_seed=first, name=f"seeds-{first}-{first + 3}", extra_config=eps)
+    arm = {"vs_dqn": "ahead", "auc_vs_dqn": "ahead", "vs_random": "ahead"}
+    study = {"tasks": {"t": {"arms": {"paper": {}, "n_step3": {**arm, "final_success": 0.47},
+                                      "flat": {**arm, "final_success": 0.17},
+                                      "combined_x": arm}, "missing": []}}}
+    file = tmp_path / "study.json"
+    file.write_text(json.dumps(study))
+    out = subprocess.run([sys.executable, str(ROOT / "examples/protocol_choice.py"), str(file),
+                          "--runs", str(runs)], capture_output=True, text=True, check=True).stdout
+    assert ("  t: against the best one-change row `n_step3` (0.470): final ahead, AUC ahead"
+            in out)
+    bad = subprocess.run([sys.executable, str(ROOT / "examples/protocol_choice.py"), str(file),
+                          "--runs", str(tmp_path / "nope")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--runs" in bad.stderr and "no such directory" in bad.stderr

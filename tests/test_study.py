@@ -271,15 +271,14 @@ def test_an_arm_in_shards_is_the_same_experiment_as_its_whole_run(tiny_set, tmp_
     arm with the whole run's numbers; adding shards to a complete arm keeps it complete."""
     text = smoke_study(tiny_set.path, steps=200).replace("eval_every = 500",
                                                           "eval_every = 100")
+    text = text[:text.index("[arms.dqn-embodied]")]  # dqn alone: 1 whole run and 2 shards
     whole_file = write_study(tmp_path / "whole", text)
     sharded_file = write_study(tmp_path / "sharded", text.replace(
         '[arms.dqn]\nmethod = "dqn"', '[arms.dqn]\nmethod = "dqn"\nshards = 2'))
-    assert states(sharded_file, sharded_file.parent) == {
-        "put-near/dqn": "missing", "put-near/dqn-embodied": "missing"}
+    assert states(sharded_file, sharded_file.parent) == {"put-near/dqn": "missing"}
     parts = json.loads(esc("study", "status", sharded_file, "--json",
                            cwd=sharded_file.parent).stdout)["runs"]
-    assert [(r["arm"], r["part"]) for r in parts] == [
-        ("dqn", "seeds-0-0"), ("dqn", "seeds-1-1"), ("dqn-embodied", "")]
+    assert [(r["arm"], r["part"]) for r in parts] == [("dqn", "seeds-0-0"), ("dqn", "seeds-1-1")]
     # a whole run begun before shards were added is resumed whole, not split
     with contextlib.chdir(sharded_file.parent):
         dqn = next(c for c in load_study(sharded_file).cells if c.arm == "dqn")
@@ -315,8 +314,7 @@ def test_an_arm_in_shards_is_the_same_experiment_as_its_whole_run(tiny_set, tmp_
     # shards added to an arm whose whole run is complete: complete as it is, nothing to run
     whole_file.write_text(whole_file.read_text().replace(
         '[arms.dqn]\nmethod = "dqn"', '[arms.dqn]\nmethod = "dqn"\nshards = 2'))
-    assert states(whole_file, whole_file.parent) == {"put-near/dqn": "complete",
-                                                     "put-near/dqn-embodied": "complete"}
+    assert states(whole_file, whole_file.parent) == {"put-near/dqn": "complete"}
 
 
 # -- bad input: one line, exit 2, nothing started or written -------------------------------------
