@@ -62,7 +62,7 @@ import fnmatch
 import os
 import re
 import tomllib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 from esc_cli.analysis.runlabels import run_label
@@ -137,8 +137,8 @@ class Study:
             if "/" not in pattern:
                 raise EscError(f"--only {pattern}: expected TASK/ARM, e.g. "
                                f"{self.cells[0].key}")
-            found = [c for c in self.cells if picks([pattern], c)
-                     or any(picks([pattern], shard) for shard in c.shards)]
+            found = [c for c in self.cells
+                     if any(picks([pattern], run) for run in (c, *c.shards))]
             if not found:
                 raise EscError(f"--only {pattern}: no such run in {self.file}; its runs: "
                                f"{', '.join(c.key for c in self.cells)}")
@@ -250,12 +250,12 @@ def _load(file: Path, set_path: Path | None, dir: Path | None, tasks_override: d
             if task not in arm_table.get("tasks", tasks):
                 continue
             kept, work_dir = study_dir / runs.format(task=task, arm=arm), work / task / arm
-            cell = Cell(task, arm, *_cell(data, task, task_table, arm, arm_table, set_art,
-                                           set_pending, fail), kept=kept, work=work_dir)
-            cell = replace(cell, shards=tuple(
+            whole = _cell(data, task, task_table, arm, arm_table, set_art, set_pending, fail)
+            shards = tuple(
                 Cell(task, arm, *part, kept=kept / name, work=work_dir / name, part=name)
-                for name, part in _shards(data, task, task_table, arm, arm_table, cell.config,
-                                          set_art, set_pending, fail)))
+                for name, part in _shards(data, task, task_table, arm, arm_table, whole[0],
+                                          set_art, set_pending, fail))
+            cell = Cell(task, arm, *whole, kept=kept, work=work_dir, shards=shards)
             label = run_label(cell.run_config)
             if label in labels:
                 raise fail(f"arms.{arm}", f"on {task}, its runs would be labelled {label}, as "
