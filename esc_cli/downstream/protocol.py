@@ -33,6 +33,9 @@ PROTOCOLS = {
 }
 
 
+DEFAULT_PROTOCOL = "paper"  # finetune's (and a study's) protocol when none is named
+
+
 def get_protocol(name: str) -> Protocol:
     if name not in PROTOCOLS:
         raise EscError(f"--protocol {name}: unknown; known protocols: {', '.join(PROTOCOLS)}")
@@ -41,11 +44,9 @@ def get_protocol(name: str) -> Protocol:
 
 def expand(name: str | None, method: str, eval_epsilon: tuple[float, ...] | None,
            overrides: dict) -> tuple[tuple[float, ...], dict]:
-    """The evaluation epsilons and ``--hp`` overrides a run gets: the protocol's values,
-    under what was given explicitly. Without a protocol: the given values (greedy if none)."""
-    if name is None:
-        return eval_epsilon if eval_epsilon is not None else (0.0,), dict(overrides)
-    protocol = get_protocol(name)
+    """The evaluation epsilons and ``--hp`` overrides a run gets: the protocol's values
+    (``DEFAULT_PROTOCOL``'s when none is named), under what was given explicitly."""
+    protocol = get_protocol(name if name is not None else DEFAULT_PROTOCOL)
     hyper = {} if method == "random" else dict(protocol.hyper)
     return (eval_epsilon if eval_epsilon is not None else protocol.eval_epsilon,
             {**hyper, **overrides})
