@@ -14,7 +14,8 @@ import json
 import time
 from pathlib import Path
 
-from esc_cli.base.artifacts import data_files, open_artifact, verify
+from esc_cli.base.artifacts import data_files, open_artifact
+from esc_cli.base.verify import verify
 
 
 def best(fn, repeats: int) -> float:

@@ -113,7 +113,7 @@ def verify(
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Re-hash an artifact's files against its manifest: ok, missing, changed, unexpected."""
-    from esc_cli.base.artifacts import verify as run_verify
+    from esc_cli.base.verify import verify as run_verify
 
     results = run_verify(path, inputs=inputs)
     if as_json:

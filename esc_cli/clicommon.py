@@ -11,8 +11,9 @@ import typer
 from rich.markup import escape
 
 from esc_cli.base import stopping
-from esc_cli.base.artifacts import EscError, abandon_open_writers, verify_inputs
+from esc_cli.base.artifacts import EscError, abandon_open_writers
 from esc_cli.base.console import console
+from esc_cli.base.verify import verify_inputs
 
 Out = Annotated[
     Path | None,

@@ -13,7 +13,7 @@ import json
 import shutil
 from pathlib import Path
 
-from esc_cli.base.artifacts import verify_one
+from esc_cli.base.verify import verify_one
 
 KINDS = ("vae", "sf", "set")
 

@@ -11,7 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from esc_cli.base import console
-from esc_cli.base.artifacts import open_artifact, verify_one
+from esc_cli.base.artifacts import open_artifact
+from esc_cli.base.verify import verify_one
 from esc_cli.cli import app
 
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from esc_cli.base.artifacts import open_artifact, verify_one
+from esc_cli.base.artifacts import open_artifact
+from esc_cli.base.verify import verify_one
 
 ESC = [sys.executable, "-m", "esc_cli"]
 

@@ -19,7 +19,8 @@ import pytest
 from test_signals import descendants, wait_for  # noqa: E402 (the same helpers)
 from typer.testing import CliRunner
 
-from esc_cli.base.artifacts import PARTIAL_MARK, open_artifact, partial_dir, verify_one
+from esc_cli.base.artifacts import PARTIAL_MARK, open_artifact, partial_dir
+from esc_cli.base.verify import verify_one
 from esc_cli.cli import app
 from esc_cli.downstream.finetune import KNOWN_METHODS, FinetuneConfig, prepare_run
 from esc_cli.runners.studyfile import input_ids, load_study

@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from esc_cli.base.artifacts import ArtifactWriter, EscError, verify_one
+from esc_cli.base.artifacts import ArtifactWriter, EscError
+from esc_cli.base.verify import verify_one
 from esc_cli.base.writelock import LOCK_NAME, holder
 from esc_cli.cli import app
 from esc_cli.runners.studyfile import load_study
