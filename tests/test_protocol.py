@@ -337,6 +337,26 @@ def test_protocol_paper_is_todays_defaults(tmp_path):
     assert a["id"] == b["id"] and b["runtime"]["protocol"] == "paper"
 
 
+def test_protocol_field_is_its_options_given_one_by_one(tmp_path):
+    cli = CliRunner()
+    named = cli.invoke(app, [*BASE, "--protocol", "field", "--out", str(tmp_path / "a")])
+    spelled = cli.invoke(app, [*BASE, "--eval-epsilon", "0.05", "--hp", "n_step=3", "--hp",
+                               "double=true", "--out", str(tmp_path / "b")])
+    assert named.exit_code == 0 and spelled.exit_code == 0, named.output
+    a = json.loads((tmp_path / "a/manifest.json").read_text())
+    b = json.loads((tmp_path / "b/manifest.json").read_text())
+    assert a["id"] == b["id"] and a["runtime"]["protocol"] == "field"  # the id: the values
+    assert a["config"]["eval_epsilon"] == 0.05
+    assert a["config"]["hyper"]["n_step"] == 3 and a["config"]["hyper"]["double"] is True
+    # an option given explicitly wins over the protocol's
+    one_step = cli.invoke(app, [*BASE, "--protocol", "field", "--hp", "n_step=1", "--out",
+                                str(tmp_path / "c")])
+    assert one_step.exit_code == 0, one_step.output
+    c = json.loads((tmp_path / "c/manifest.json").read_text())
+    assert "n_step" not in c["config"]["hyper"]  # at its default: left out of the config
+    assert c["config"]["hyper"]["double"] is True
+
+
 def test_random_with_a_set_says_it_ignores_it(tmp_path, tiny_set):
     result = CliRunner().invoke(app, ["finetune", "--task", "pickup-grey-box", "--method",
                                       "random", "--set", str(tiny_set.path), "--steps", "100",
