@@ -337,6 +337,15 @@ BAD = {
                                             "put-near/dqn: shards = 3: must be at least 1 and "
                                             "divide its 2 seeds", None),
     "a set that does not exist": ('dir = "kept"', 'dir = "kept"', "set: ", "no such directory"),
+    "a control that is not an arm": ('[arms.dqn]\nmethod = "dqn"', '[arms.dqn]\nmethod = '
+                                     '"dqn"\ncontrol = "dqn-embodid"', "arms.dqn.control: "
+                                     "'dqn-embodid': not another arm of this study", None),
+    "an arm its own control": ('[arms.dqn]\nmethod = "dqn"', '[arms.dqn]\nmethod = "dqn"\n'
+                               'control = ["dqn"]', "arms.dqn.control: 'dqn': not another arm",
+                               None),
+    "a control that is not a name": ('[arms.dqn]\nmethod = "dqn"', '[arms.dqn]\nmethod = '
+                                     '"dqn"\ncontrol = 3', "arms.dqn.control: 3: expected an "
+                                     "arm's name, or a list of them", None),
 }
 
 

@@ -35,7 +35,9 @@ Keys (anything else is refused, named):
   ``shards`` (below); an option left out takes ``esc finetune``'s default;
 - a task (``[tasks.NAME]``): ``id`` (a registered MiniGrid/BabyAI id; default NAME itself),
   ``room_size``, ``boxes``, ``max_episode_steps``, and the run options;
-- an arm (``[arms.NAME]``): ``method`` (required), ``tasks``, and the run options.
+- an arm (``[arms.NAME]``): ``method`` (required), ``tasks``, ``control`` (the arm, or list
+  of arms, that removes what this arm adds: ``esc study report`` judges the arm against
+  each beside dqn), and the run options.
 
 Each (task, arm) resolves to the :class:`~esc_cli.downstream.finetune.FinetuneConfig` that
 ``esc finetune`` would build from the same options, and to its run id, read from the set's
@@ -62,7 +64,7 @@ import fnmatch
 import os
 import re
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from esc_cli.analysis.runlabels import run_label
@@ -80,7 +82,7 @@ TASK_OPTIONS = {"id": str, "room_size": int, "boxes": int, "max_episode_steps": 
 TOP_KEYS = {"name": str, "set": str, "dir": str, "runs": str, "reports": str, "tasks": dict,
             "arms": dict, **RUN_OPTIONS}
 TASK_KEYS = {**TASK_OPTIONS, **RUN_OPTIONS}
-ARM_KEYS = {"method": str, "tasks": list, **RUN_OPTIONS}
+ARM_KEYS = {"method": str, "tasks": list, "control": "arms", **RUN_OPTIONS}
 RUNS_TEMPLATE = "runs/{task}/{arm}"
 REPORTS_TEMPLATE = "{task}"
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")  # a name that is also a directory
@@ -119,6 +121,7 @@ class Study:
     arms: tuple[str, ...]
     cells: tuple[Cell, ...]
     reports: str  # template of a task's report directory under dir (or --out)
+    controls: dict[str, tuple[str, ...]] = field(default_factory=dict)  # arm -> its controls
 
     @property
     def work(self) -> Path:
@@ -216,6 +219,8 @@ def _load(file: Path, set_path: Path | None, dir: Path | None, tasks_override: d
             if not isinstance(task, str) or task not in tasks:
                 raise fail(f"arms.{arm}.tasks", f"{task!r}: not a task of this study; its "
                            f"tasks: {', '.join(tasks)}")
+    controls = {arm: _controls(arm, table["control"], arms, fail)
+                for arm, table in arms.items() if "control" in table}
 
     root = file.parent
     study_dir = (Path(dir) if dir is not None
@@ -264,7 +269,18 @@ def _load(file: Path, set_path: Path | None, dir: Path | None, tasks_override: d
                            "ablation, or drop it")
             labels[label] = arm
             cells.append(cell)
-    return Study(file, name, study_dir, tuple(tasks), tuple(arms), tuple(cells), reports)
+    return Study(file, name, study_dir, tuple(tasks), tuple(arms), tuple(cells), reports,
+                 controls)
+
+
+def _controls(arm: str, given: str | list, arms: dict, fail) -> tuple[str, ...]:
+    """An arm's ``control``: one arm or a list of them, each another arm of the study."""
+    names = (given,) if isinstance(given, str) else tuple(given)
+    for name in names:
+        if name not in arms or name == arm:
+            raise fail(f"arms.{arm}.control", f"{name!r}: not another arm of this study; its "
+                       f"arms: {', '.join(a for a in arms if a != arm)}")
+    return names
 
 
 def _check_keys(table: dict, known: dict, where: str, fail) -> None:
@@ -277,6 +293,10 @@ def _check_keys(table: dict, known: dict, where: str, fail) -> None:
             ok = values and all(isinstance(v, int | float) and not isinstance(v, bool)
                                 for v in values)
             want = "a probability, or a list of them"
+        elif kind == "arms":
+            values = [value] if isinstance(value, str) else value
+            ok = isinstance(values, list) and values and all(isinstance(v, str) for v in values)
+            want = "an arm's name, or a list of them"
         elif kind is int:
             ok, want = isinstance(value, int) and not isinstance(value, bool), "an integer"
         elif kind is list:

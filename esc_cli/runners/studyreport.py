@@ -8,7 +8,9 @@ evaluate` into ``<dir>/<task>/`` (``reports`` in the study file moves it; ``--ou
 
 - ``study.json``: per task, each arm's final success, IQM and AUC with their intervals, its
   verdict against ``dqn`` (eval's rule, P(arm > dqn) on final success) and, where the study
-  has a ``random`` arm, against random; the paper's four claims; the arms not run yet;
+  has a ``random`` arm, against random; for an arm with a ``control``, its verdicts against
+  each control (``vs_control``, ``ahead_of_controls``, ``goal_met``); the paper's four
+  claims; the arms not run yet;
 - ``study.md``: the same as tables;
 - ``study.png``: a row per task, a line per arm (mean success, bootstrap band).
 """
@@ -76,6 +78,7 @@ def report(study: Study, out: Path | None = None, config: EvalConfig | None = No
         for row in done:
             label = next(m for m, s in summary["methods"].items() if row.cell.id in s["runs"])
             entry["arms"][row.cell.arm] = _arm(row.cell, label, summary, methods, config)
+        _against_controls(entry["arms"], study.controls, summary, methods, config)
         entry["claims"] = summary.get("claims", {})
         entry["on_the_floor"] = summary.get("on_the_floor")
         curves[task] = _read_curves(artifact.path / "curves.csv", entry["arms"])
@@ -93,18 +96,10 @@ def _arm(cell, label: str, summary: dict, methods: dict, config: EvalConfig) -> 
     arm = {"method": cell.config.method, "label": label, "seeds": s["seeds"],
            **{k: s[k] for k in NUMBERS}}
     if label != BASELINE and BASELINE in methods and cell.config.method != RANDOM:
-        p = stats.prob_improvement(methods[label].success[:, -1],
-                                   methods[BASELINE].success[:, -1], config.bootstrap_samples,
-                                   method_rng(config.seed, f"{label}>{BASELINE}"))
         dqn = summary["methods"][BASELINE]
-        arm["vs_dqn"] = compare(s, dqn, p, config.min_seeds)
-        arm["vs_dqn_prob_improvement"] = p
-        auc_p = stats.prob_improvement(methods[label].success.mean(axis=1),
-                                       methods[BASELINE].success.mean(axis=1),
-                                       config.bootstrap_samples,
-                                       method_rng(config.seed, f"{label}>{BASELINE}:auc"))
-        arm["auc_vs_dqn"] = compare(s, dqn, auc_p, config.min_seeds, of="auc_")
-        arm["auc_vs_dqn_prob_improvement"] = auc_p
+        (arm["vs_dqn"], arm["vs_dqn_prob_improvement"], arm["auc_vs_dqn"],
+         arm["auc_vs_dqn_prob_improvement"]) = _pairwise(label, BASELINE, summary, methods,
+                                                         config)
         # the first evaluation where the arm's mean success reaches dqn's final mean
         arm["steps_to_dqn_final"] = steps_to_threshold(
             methods[label].steps, methods[label].success.mean(axis=0), dqn["final_success"])
@@ -114,6 +109,47 @@ def _arm(cell, label: str, summary: dict, methods: dict, config: EvalConfig) -> 
         arm["vs_random"] = s["vs_random"]
         arm["vs_random_prob_improvement"] = s["vs_random_prob_improvement"]
     return arm
+
+
+def _pairwise(label: str, other: str, summary: dict, methods: dict,
+              config: EvalConfig) -> tuple[str, dict, str, dict]:
+    """eval's verdict of ``label`` against ``other`` on final success and on each seed's
+    AUC, with P(label > other) of each: (final, P, AUC, P of AUC)."""
+    mine, theirs = methods[label].success, methods[other].success  # (seeds, evaluations)
+    s, o = summary["methods"][label], summary["methods"][other]
+    p = stats.prob_improvement(mine[:, -1], theirs[:, -1], config.bootstrap_samples,
+                               method_rng(config.seed, f"{label}>{other}"))
+    auc_p = stats.prob_improvement(mine.mean(axis=1), theirs.mean(axis=1),
+                                   config.bootstrap_samples,
+                                   method_rng(config.seed, f"{label}>{other}:auc"))
+    return (compare(s, o, p, config.min_seeds), p,
+            compare(s, o, auc_p, config.min_seeds, of="auc_"), auc_p)
+
+
+def _against_controls(arms: dict, controls: dict, summary: dict, methods: dict,
+                      config: EvalConfig) -> None:
+    """Each arm with a ``control`` against it, on one task: ``vs_control`` (per control,
+    eval's verdicts on final success and AUC), ``ahead_of_controls`` (AUC ahead of every
+    control: the gain is what the arm adds, not what its control keeps) and ``goal_met``
+    (``pays_off`` and ahead of its controls); None while a control is not complete."""
+    for arm, names in controls.items():
+        if arm not in arms:
+            continue
+        own, verdicts = arms[arm], {}
+        for name in names:
+            if name not in arms:
+                verdicts[name] = "not complete"
+                continue
+            final, p, auc, auc_p = _pairwise(own["label"], arms[name]["label"], summary,
+                                             methods, config)
+            verdicts[name] = {"final": final, "auc": auc, "prob_improvement": p,
+                              "auc_prob_improvement": auc_p}
+        own["vs_control"] = verdicts
+        judged = [v for v in verdicts.values() if isinstance(v, dict)]
+        own["ahead_of_controls"] = (None if len(judged) < len(names)
+                                    else all(v["auc"] == "ahead" for v in judged))
+        own["goal_met"] = (None if own["ahead_of_controls"] is None or "pays_off" not in own
+                           else own["pays_off"] and own["ahead_of_controls"])
 
 
 def _read_curves(path: Path, arms: dict) -> dict[str, dict]:
@@ -176,6 +212,7 @@ def study_markdown(result: dict) -> str:
                 f"| {a.get('vs_dqn', '-')} | {a.get('auc_vs_dqn', '-')} "
                 f"| {_steps(a.get('steps_to_dqn_final', '-'))} "
                 f"| {_yes_no(a.get('pays_off'))} | {a.get('vs_random', '-')} |")
+        lines += _controls_markdown(entry["arms"])
         if entry["missing"]:
             lines += ["", f"Not complete yet: {', '.join(entry['missing'])}."]
         claims = claims_markdown(entry.get("claims", {}))
@@ -183,6 +220,22 @@ def study_markdown(result: dict) -> str:
             lines += ["", "The paper's four claims on this task:", "", *claims]
         lines.append("")
     return "\n".join(lines)
+
+
+def _controls_markdown(arms: dict) -> list[str]:
+    """The arms judged against their controls, one row per (arm, control)."""
+    rows = []
+    for arm, a in arms.items():
+        for name, v in a.get("vs_control", {}).items():
+            final, auc = (v, v) if isinstance(v, str) else (v["final"], v["auc"])
+            rows.append(f"| {arm} | {name} | {final} | {auc} | {_yes_no(a.get('pays_off'))} "
+                        f"| {_yes_no(a['ahead_of_controls'])} | {_yes_no(a['goal_met'])} |")
+    if not rows:
+        return []
+    return ["", "Against their controls (each control removes what the arm adds; *goal met*: "
+            "pays off against dqn and AUC ahead of every control):", "",
+            "| arm | control | final vs control | AUC vs control | pays off "
+            "| ahead of controls | goal met |", "|---|---|---|---|---|---|---|", *rows]
 
 
 def plot_study(path: Path, name: str, curves: dict[str, dict]) -> None:
