@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 from esc_cli.base.artifacts import open_artifact
 from esc_cli.cli import app
 from esc_cli.downstream.finetune import METHODS
+from esc_cli.downstream.protocol import DEFAULT_PROTOCOL, get_protocol
 from esc_cli.runners import pipeline
 from esc_cli.runners.studyfile import load_study
 
@@ -76,8 +77,10 @@ def test_each_scale_names_a_study_of_the_five_methods_with_its_settings(scale, t
         assert (c.task, c.method, c.seeds, c.steps, c.eval_every, c.eval_episodes) == (
             "put-near", cell.arm, seeds, steps, every, episodes)
         assert (c.room_size, c.boxes, c.max_episode_steps) == tuple(options.values())
-        assert c.hyper == {k: ",".join(map(str, v)) if isinstance(v, list) else str(v)
-                           for k, v in hyper.items()}  # as --hp gives them
+        given = {k: ",".join(map(str, v)) if isinstance(v, list) else str(v)
+                 for k, v in hyper.items()}  # as --hp gives them
+        # under finetune's default protocol's values, as esc finetune without --protocol
+        assert c.hyper == {**get_protocol(DEFAULT_PROTOCOL).hyper, **given}
     moved = load_study(file, dir=tmp_path / "out")  # the pipeline's directory in place of dir
     assert [c.kept for c in moved.cells] == [tmp_path / "out" / "runs" / m for m in METHODS]
 
