@@ -300,7 +300,7 @@ def finetune(
         "(0,0.05), score each policy in the same rounds. Default: the protocol's, else 0.",
         show_default=False)] = None,
     protocol: Annotated[str | None, typer.Option(
-        help="A named protocol (paper, ...: see the README) for the evaluation epsilon and "
+        help="A named protocol (paper, field: see the README) for the evaluation epsilon and "
         "the DQN options; --hp and --eval-epsilon given explicitly win.",
         show_default=False)] = None,
     seed: Annotated[int, typer.Option(help="First seed: runs use seed ... seed+seeds-1.")] = 0,
