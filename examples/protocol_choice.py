@@ -21,9 +21,8 @@ import argparse
 import json
 from pathlib import Path
 
-from esc_cli.analysis import stats
-from esc_cli.analysis.report import EvalConfig, load_runs, method_rng, summarize_method
-from esc_cli.analysis.verdicts import compare
+from esc_cli.analysis.report import EvalConfig, load_runs, summarize_method
+from esc_cli.runners.studyreport import pairwise
 
 NOT_OPTIONS = ("random", "paper")  # the floor and the reference, not one-change rows
 COMBINED = "combined"  # the prefix of a combination row's arm name
@@ -54,15 +53,9 @@ def against(runs: Path, task: str, row: str, other: str, config: EvalConfig) -> 
     """The combination row against another row of the task: eval's verdicts on final
     success and on AUC, from the kept runs' per-seed curves."""
     mine, theirs = pooled(runs, task, row, config), pooled(runs, task, other, config)
-    mine_summary, theirs_summary = summarize_method(mine, config), summarize_method(theirs,
-                                                                                      config)
-    verdicts = []
-    for of, per_seed in (("", lambda c: c.success[:, -1]),  # final success (n_seeds,)
-                         ("auc_", lambda c: c.success.mean(axis=1))):  # AUC (n_seeds,)
-        p = stats.prob_improvement(per_seed(mine), per_seed(theirs), config.bootstrap_samples,
-                                   method_rng(config.seed, f"{mine.method}>{theirs.method}{of}"))
-        verdicts.append(compare(mine_summary, theirs_summary, p, config.min_seeds, of=of))
-    return f"final {verdicts[0]}, AUC {verdicts[1]}"
+    final, _, auc, _ = pairwise(mine, theirs, summarize_method(mine, config),
+                                summarize_method(theirs, config), config)
+    return f"final {final}, AUC {auc}"
 
 
 def main() -> None:

@@ -111,19 +111,25 @@ def _arm(cell, label: str, summary: dict, methods: dict, config: EvalConfig) -> 
     return arm
 
 
+def pairwise(mine, theirs, mine_summary: dict, theirs_summary: dict,
+             config: EvalConfig) -> tuple[str, dict, str, dict]:
+    """eval's verdict of one method's curves (``MethodCurves``) against another's on final
+    success and on each seed's AUC, with P(mine > theirs) of each: (final, P, AUC, P of AUC)."""
+    a, b = mine.success, theirs.success  # (seeds, evaluations)
+    key = f"{mine.method}>{theirs.method}"
+    p = stats.prob_improvement(a[:, -1], b[:, -1], config.bootstrap_samples,
+                               method_rng(config.seed, key))
+    auc_p = stats.prob_improvement(a.mean(axis=1), b.mean(axis=1), config.bootstrap_samples,
+                                   method_rng(config.seed, f"{key}:auc"))
+    return (compare(mine_summary, theirs_summary, p, config.min_seeds), p,
+            compare(mine_summary, theirs_summary, auc_p, config.min_seeds, of="auc_"), auc_p)
+
+
 def _pairwise(label: str, other: str, summary: dict, methods: dict,
               config: EvalConfig) -> tuple[str, dict, str, dict]:
-    """eval's verdict of ``label`` against ``other`` on final success and on each seed's
-    AUC, with P(label > other) of each: (final, P, AUC, P of AUC)."""
-    mine, theirs = methods[label].success, methods[other].success  # (seeds, evaluations)
-    s, o = summary["methods"][label], summary["methods"][other]
-    p = stats.prob_improvement(mine[:, -1], theirs[:, -1], config.bootstrap_samples,
-                               method_rng(config.seed, f"{label}>{other}"))
-    auc_p = stats.prob_improvement(mine.mean(axis=1), theirs.mean(axis=1),
-                                   config.bootstrap_samples,
-                                   method_rng(config.seed, f"{label}>{other}:auc"))
-    return (compare(s, o, p, config.min_seeds), p,
-            compare(s, o, auc_p, config.min_seeds, of="auc_"), auc_p)
+    """:func:`pairwise` of two labels of one task's report."""
+    return pairwise(methods[label], methods[other], summary["methods"][label],
+                    summary["methods"][other], config)
 
 
 def _against_controls(arms: dict, controls: dict, summary: dict, methods: dict,
