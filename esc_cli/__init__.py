@@ -1,3 +1,3 @@
 """esc: embodied set construction on MiniGrid (pre-train once, reuse downstream)."""
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"

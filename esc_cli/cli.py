@@ -39,7 +39,7 @@ from esc_cli.clicommon import (
 )
 from esc_cli.climinari import export_app, import_app
 from esc_cli.clistudy import study_app
-from esc_cli.downstream.protocol import expand, parse_epsilons
+from esc_cli.downstream.protocol import DEFAULT_PROTOCOL, expand, parse_epsilons
 from esc_cli.runners.raybackend import finetune_runs
 
 app = typer.Typer(
@@ -297,11 +297,11 @@ def finetune(
     eval_episodes: Annotated[int, typer.Option(help="Episodes per evaluation and seed.")] = 50,
     eval_epsilon: Annotated[str | None, typer.Option(
         help="The evaluation policy's epsilon (0: greedy); several, comma-separated "
-        "(0,0.05), score each policy in the same rounds. Default: the protocol's, else 0.",
+        "(0,0.05), score each policy in the same rounds. Default: the protocol's.",
         show_default=False)] = None,
     protocol: Annotated[str | None, typer.Option(
         help="A named protocol (paper, field: see the README) for the evaluation epsilon and "
-        "the DQN options; --hp and --eval-epsilon given explicitly win.",
+        "the DQN options; --hp and --eval-epsilon given explicitly win. Default: field.",
         show_default=False)] = None,
     seed: Annotated[int, typer.Option(help="First seed: runs use seed ... seed+seeds-1.")] = 0,
     room_size: RoomSize = None,
@@ -340,7 +340,8 @@ def finetune(
         task=task, method=method, seeds=seeds, steps=steps, eval_every=eval_every,
         eval_episodes=eval_episodes, seed=seed, room_size=room_size, boxes=boxes,
         max_episode_steps=max_episode_steps, hyper=overrides, precision=precision,
-        eval_epsilon=epsilons[0] if len(epsilons) == 1 else epsilons, protocol=protocol,
+        eval_epsilon=epsilons[0] if len(epsilons) == 1 else epsilons,
+        protocol=protocol or DEFAULT_PROTOCOL,
     )
     check_backend(backend, seeds_per_task)
     if backend == "ray":

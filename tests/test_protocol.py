@@ -20,6 +20,7 @@ from esc_cli.cli import app
 from esc_cli.downstream import agents, tables
 from esc_cli.downstream import finetune as ft
 from esc_cli.downstream.hyper import hyper_config, make_hyper
+from esc_cli.downstream.protocol import DEFAULT_PROTOCOL
 from esc_cli.downstream.tasks import make_minigrid_env, resolve_task
 from esc_cli.pretrain.networks import torch_threads
 
@@ -326,15 +327,19 @@ def test_bad_protocol_input_is_one_line_exit_2_nothing_written(tmp_path, args, t
     assert not out.exists() and not list(tmp_path.iterdir())
 
 
-def test_protocol_paper_is_todays_defaults(tmp_path):
+def test_no_protocol_named_is_the_default_field_and_paper_stays_apart(tmp_path):
     cli = CliRunner()
     plain = cli.invoke(app, [*BASE, "--out", str(tmp_path / "a"), "--json"])
-    paper = cli.invoke(app, [*BASE, "--protocol", "paper", "--out", str(tmp_path / "b"),
+    field = cli.invoke(app, [*BASE, "--protocol", "field", "--out", str(tmp_path / "b"),
                              "--json"])
-    assert plain.exit_code == 0 and paper.exit_code == 0, paper.output
-    a = json.loads((tmp_path / "a/manifest.json").read_text())
-    b = json.loads((tmp_path / "b/manifest.json").read_text())
-    assert a["id"] == b["id"] and b["runtime"]["protocol"] == "paper"
+    paper = cli.invoke(app, [*BASE, "--protocol", "paper", "--out", str(tmp_path / "c"),
+                             "--json"])
+    assert plain.exit_code == field.exit_code == paper.exit_code == 0, paper.output
+    a, b, c = (json.loads((tmp_path / name / "manifest.json").read_text()) for name in "abc")
+    assert DEFAULT_PROTOCOL == "field"
+    assert a["id"] == b["id"] and a["runtime"]["protocol"] == "field"
+    assert c["id"] != a["id"] and c["runtime"]["protocol"] == "paper"
+    assert "eval_epsilon" not in c["config"]  # paper: greedy, the ids runs had before
 
 
 def test_protocol_field_is_its_options_given_one_by_one(tmp_path):

@@ -71,7 +71,7 @@ from esc_cli.analysis.runlabels import run_label
 from esc_cli.base.artifacts import Artifact, EscError, artifact_id, open_artifact
 from esc_cli.downstream.finetune import NEEDS_SET, RANDOM, FinetuneConfig, run_config
 from esc_cli.downstream.hyper import make_hyper
-from esc_cli.downstream.protocol import expand
+from esc_cli.downstream.protocol import DEFAULT_PROTOCOL, expand
 from esc_cli.downstream.tasks import resolve_task
 
 WORK_ROOT = Path("artifacts") / "studies"  # full runs (with weights), while they run
@@ -371,7 +371,7 @@ def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
             room_size=task_table.get("room_size"), boxes=task_table.get("boxes"),
             max_episode_steps=task_table.get("max_episode_steps"), hyper=hyper,
             eval_epsilon=epsilons[0] if len(epsilons) == 1 else epsilons,
-            protocol=options.get("protocol"))
+            protocol=options.get("protocol") or DEFAULT_PROTOCOL)
         config.validate()
         spec = resolve_task(config.task, config.room_size, config.boxes,
                             config.max_episode_steps)
