@@ -437,6 +437,36 @@ def test_a_study_on_two_ray_nodes_survives_a_lost_node(tiny_set, tmp_path, refer
     assert run.metrics["retries"] >= 1
 
 
+def test_a_count_bonus_over_the_set_gets_the_set_and_finetunes_id(tiny_set, tmp_path):
+    """A dqn (or er, dqn-vae) arm with a count bonus over prototypes or random groups is run
+    with the study's set and records it, as esc finetune --set does; over views it needs none."""
+    bonus = {"prototype": ("dqn", "er"), "random": ("dqn-vae",), "view": ("dqn",)}
+    arms = "\n".join(f'[arms.{m}-{over}]\nmethod = "{m}"\nhp = {{ bonus = 0.01, bonus_over = '
+                     f'"{over}" }}\n' for over, methods in bonus.items() for m in methods)
+    file = write_study(tmp_path, f'name = "ids"\nset = "{tiny_set.path}"\nseeds = 2\n'
+                       f'hp = {{ hidden = [16, 16] }}\n[tasks.goal]\nroom_size = 6\n{arms}')
+    study = load_study(file)
+    assert len(study.cells) == 4
+    for cell in study.cells:
+        uses_set = not cell.arm.endswith("-view")
+        assert (cell.set_path is not None) == uses_set, cell.arm
+        *_, writer = prepare_run(cell.config, tiny_set.path if uses_set else None,
+                                 tmp_path / cell.arm, False, {})
+        assert writer.id == cell.id, cell.arm
+        assert ("set" in writer.inputs) == uses_set, cell.arm
+
+
+def test_a_count_bonus_over_prototypes_without_a_set_is_one_line(tmp_path):
+    file = write_study(tmp_path, 'name = "noset"\nseeds = 2\n[tasks.goal]\n[arms.bonus]\n'
+                       'method = "dqn"\nhp = { bonus = 0.01 }\n')
+    for command in ("run", "status"):
+        result = CliRunner().invoke(app, ["study", command, str(file)])
+        assert result.exit_code == 2, result.output
+        assert 'goal/bonus: hp bonus_over = "prototype" counts over a set' in result.output
+        assert len(result.output.strip().splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["smoke.toml"]  # write_study's name
+
+
 @pytest.mark.parametrize("file", sorted((ROOT / "studies").glob("*.toml")), ids=lambda p: p.name)
 def test_every_shipped_study_loads_and_its_kept_runs_carry_its_ids(file, monkeypatch):
     # status refuses a kept run whose id is not the one the file gives (a kept run copied

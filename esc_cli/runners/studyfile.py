@@ -70,7 +70,7 @@ from pathlib import Path
 from esc_cli.analysis.runlabels import run_label
 from esc_cli.base.artifacts import Artifact, EscError, artifact_id, open_artifact
 from esc_cli.downstream.finetune import NEEDS_SET, RANDOM, FinetuneConfig, run_config
-from esc_cli.downstream.hyper import make_hyper
+from esc_cli.downstream.hyper import make_hyper, needs_counts_set
 from esc_cli.downstream.protocol import DEFAULT_PROTOCOL, expand
 from esc_cli.downstream.tasks import resolve_task
 
@@ -312,8 +312,8 @@ def _open_set(data: dict, arms: dict, root: Path, set_path: Path | None,
               fail) -> Artifact | None:
     """The set, if an arm needs one: it must exist and pass open's checks, its sf with it."""
     needs = [a for a, t in arms.items() if t["method"] in NEEDS_SET]
-    if not needs:
-        return None
+    if not needs and "set" not in data and set_path is None:
+        return None  # a count bonus over prototypes without a set is refused per cell
     if "set" not in data and set_path is None:
         raise fail("set", f"missing; arms.{needs[0]} ({arms[needs[0]]['method']}) needs a set "
                    "artifact (esc build-set): set = \"path/to/set\", relative to the file")
@@ -375,12 +375,17 @@ def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
         config.validate()
         spec = resolve_task(config.task, config.room_size, config.boxes,
                             config.max_episode_steps)
-        manifest_config = run_config(config, spec, make_hyper(method, config.hyper))
+        hyper = make_hyper(method, config.hyper)
+        manifest_config = run_config(config, spec, hyper)
     except EscError as err:
         raise fail(f"{task}/{arm}", _keys(str(err))) from None
-    set_path = set_art.path if set_art is not None and method in NEEDS_SET else None
+    uses_set = method in NEEDS_SET or needs_counts_set(hyper)
+    if uses_set and set_art is None and not set_pending:
+        raise fail(f"{task}/{arm}", f"hp bonus_over = \"{hyper.bonus_over}\" counts over a "
+                   "set's prototypes: give the study a set = \"path/to/set\"")
+    set_path = set_art.path if set_art is not None and uses_set else None
     run_id = "" if set_pending else artifact_id("run", manifest_config,
-                                                 input_ids(method, set_art))
+                                                 input_ids(method, set_art, hyper))
     return config, manifest_config, run_id, set_path
 
 
@@ -397,15 +402,18 @@ def _hp_text(value):
     return str(value).lower() if isinstance(value, bool) else str(value)
 
 
-def input_ids(method: str, set_art: Artifact | None) -> dict[str, str]:
-    """The input ids a run of ``method`` records (as
-    :func:`esc_cli.downstream.finetune.open_pretrained` opens them), read from the set's
-    lineage: the vae and dataset need not be here."""
+def input_ids(method: str, set_art: Artifact | None, hyper=None) -> dict[str, str]:
+    """The input ids a run of ``method`` (with ``hyper``) records (as
+    :func:`esc_cli.downstream.pretrained.open_pretrained` opens them), read from the set's
+    lineage: the vae and dataset need not be here. A count bonus over prototypes (or as many
+    random groups) adds the set and its sf, whatever the method."""
+    counts = {} if hyper is None or not needs_counts_set(hyper) else {
+        "set": set_art.id, "sf": set_art.input_artifact("sf").id}
     if method not in NEEDS_SET or method == RANDOM:
-        return {}
+        return counts
     sf = set_art.input_artifact("sf")
     if method == "dqn-embodied":
         return {"set": set_art.id, "sf": sf.id}
     if method == "dqn-vae":
-        return {"vae": sf.inputs["vae"]["id"]}
-    return {"dataset": sf.inputs["dataset"]["id"]}  # er
+        return {"vae": sf.inputs["vae"]["id"], **counts}
+    return {"dataset": sf.inputs["dataset"]["id"], **counts}  # er
