@@ -40,7 +40,6 @@ from esc_cli.pretrain.networks import torch_threads
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from greedy_actions import load_runner  # noqa: E402 (examples/, next to this one)
 
-GAMMA = 0.99  # the task's discount for the observed return-to-go
 EVAL_EPSILON = 0.05
 
 
@@ -105,15 +104,15 @@ def play(runner, episodes: int, seed: int) -> list[dict]:
                 if term or trunc:
                     active[i] = False
                     row["success"].append(float(info["success"]))
-                    row["return_to_go"].extend(return_to_go(rewards[i]))
+                    row["return_to_go"].extend(return_to_go(rewards[i], runner.hyper.gamma))
     return per_seed
 
 
-def return_to_go(rewards: list[float]) -> list[float]:
+def return_to_go(rewards: list[float], gamma: float) -> list[float]:
     """sum_k gamma^k r_{t+k} for every step t of one episode (T,) -> (T,)."""
     out, g = [], 0.0
     for r in reversed(rewards):
-        g = r + GAMMA * g
+        g = r + gamma * g
         out.append(g)
     return out[::-1]
 
@@ -153,7 +152,7 @@ def main() -> None:
     per_seed = [summarise(s, row) for s, row in zip(runner.seeds, rows, strict=True)]
     print(json.dumps({"run": str(args.run), "v_role": runner.hyper.v_role,
                       "episodes_per_seed": args.episodes, "eval_epsilon": EVAL_EPSILON,
-                      "gamma": GAMMA, "prototypes_total": len(runner.agent.prototypes),
+                      "gamma": runner.hyper.gamma, "prototypes_total": len(runner.agent.prototypes),
                       "per_seed": per_seed}))
 
 

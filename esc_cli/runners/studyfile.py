@@ -313,7 +313,7 @@ def _open_set(data: dict, arms: dict, root: Path, set_path: Path | None,
     """The set, if an arm needs one: it must exist and pass open's checks, its sf with it."""
     needs = [a for a, t in arms.items() if t["method"] in NEEDS_SET]
     if not needs and "set" not in data and set_path is None:
-        return None  # a count bonus over prototypes without a set is refused per cell
+        return None  # a cell whose count bonus needs the set refuses itself (_cell)
     if "set" not in data and set_path is None:
         raise fail("set", f"missing; arms.{needs[0]} ({arms[needs[0]]['method']}) needs a set "
                    "artifact (esc build-set): set = \"path/to/set\", relative to the file")
@@ -407,13 +407,13 @@ def input_ids(method: str, set_art: Artifact | None, hyper=None) -> dict[str, st
     :func:`esc_cli.downstream.pretrained.open_pretrained` opens them), read from the set's
     lineage: the vae and dataset need not be here. A count bonus over prototypes (or as many
     random groups) adds the set and its sf, whatever the method."""
-    counts = {} if hyper is None or not needs_counts_set(hyper) else {
-        "set": set_art.id, "sf": set_art.input_artifact("sf").id}
-    if method not in NEEDS_SET or method == RANDOM:
-        return counts
+    counts = hyper is not None and needs_counts_set(hyper)
+    if (method not in NEEDS_SET or method == RANDOM) and not counts:
+        return {}
     sf = set_art.input_artifact("sf")
-    if method == "dqn-embodied":
-        return {"set": set_art.id, "sf": sf.id}
-    if method == "dqn-vae":
-        return {"vae": sf.inputs["vae"]["id"], **counts}
-    return {"dataset": sf.inputs["dataset"]["id"], **counts}  # er
+    set_ids = {"set": set_art.id, "sf": sf.id}
+    if method == "dqn-embodied" or method not in NEEDS_SET:
+        return set_ids
+    own = ({"vae": sf.inputs["vae"]["id"]} if method == "dqn-vae"
+           else {"dataset": sf.inputs["dataset"]["id"]})  # er
+    return {**own, **set_ids} if counts else own
