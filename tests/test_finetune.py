@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import csv
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -360,12 +361,16 @@ def test_interrupt_leaves_nothing_that_looks_complete(tmp_path, monkeypatch):
     assert not out.exists() and not list(tmp_path.iterdir())
 
 
-@pytest.mark.parametrize("method", ["dqn", "dqn-embodied"])
-def test_resume_continues_an_interrupted_run_exactly(tmp_path, tiny_set, method,
+@pytest.mark.parametrize("method,hyper", [
+    ("dqn", {}), ("dqn-embodied", {}),
+    ("dqn-embodied", {"v_role": "shaping", "v_target": "return"}),  # returns-to-go in replay
+])
+def test_resume_continues_an_interrupted_run_exactly(tmp_path, tiny_set, method, hyper,
                                                     finetune_interrupt):
     """Interrupted at step 500 of 600 (checkpoints after the evaluations at 200 and 400),
     then --resume: the same curves and bit-identical weights as a run never interrupted."""
     config = small(method, 2, steps=600)
+    config = replace(config, hyper={**config.hyper, **hyper})
     whole, _ = ft.finetune(config, tiny_set.path, out=tmp_path / "whole", quiet=True)
     finetune_interrupt.at(500)
     out = tmp_path / "cut"

@@ -15,6 +15,7 @@ from esc_cli.downstream import agents
 from esc_cli.downstream import finetune as ft
 from esc_cli.downstream.bonus import CountBonus
 from esc_cli.downstream.hyper import annealed, make_hyper
+from esc_cli.downstream.qnets import per_seed_loss
 from esc_cli.pretrain.networks import torch_threads
 
 FAST = {"learning_starts": 50, "target_network_frequency": 100, "batch_size": 8,
@@ -117,6 +118,58 @@ def test_shaping_run_trains(tiny_set, tmp_path):
     assert np.isfinite(run.metrics["final_q_loss"]) and np.isfinite(run.metrics["final_v_loss"])
 
 
+# -- shaping with a potential learned from returns (v_target=return) -----------------------
+def test_replay_writes_each_rows_return_to_go_when_its_episode_ends():
+    from esc_cli.downstream.tables import Replay
+
+    replay = Replay(2, 4, returns=True)
+    zeros = np.zeros(2)
+
+    def add(rewards, ended):
+        replay.add(obs=zeros, next_obs=zeros, action=zeros, reward=np.array(rewards),
+                   terminated=zeros, text=zeros, next_text=zeros, ended=np.array(ended))
+        for i in np.flatnonzero(ended):
+            replay.close_episode(int(i), 0.5)
+
+    add([1.0, 2.0], [0, 0])
+    add([0.0, 2.0], [0, 1])  # seed 1's episode ends: 2 + 0.5 * 2 = 3, then 2
+    add([4.0, 8.0], [1, 0])  # seed 0's: 1 + 0.5 * 0 + 0.25 * 4 = 2, 0 + 0.5 * 4 = 2, 4
+    known, rtg = replay.data["return_known"], replay.data["return_to_go"]
+    assert known[0, :3].tolist() == [1, 1, 1] and rtg[0, :3].tolist() == [2.0, 2.0, 4.0]
+    assert known[1, :3].tolist() == [1, 1, 0] and rtg[1, :2].tolist() == [3.0, 2.0]
+    add([0.0, 0.0], [0, 0])
+    add([0.0, 1.0], [0, 1])  # wraps over row 0: seed 1's episode is rows 2, 3, 0
+    assert known[0].tolist() == [0, 1, 1, 0]  # overwritten and open rows are not known
+    assert rtg[1, [2, 3, 0]].tolist() == [8.0 + 0.5 * 0 + 0.25 * 1, 0.5, 1.0]
+
+
+def test_masked_loss_is_each_seeds_mean_over_its_known_rows():
+    pred, target = torch.tensor([[1.0, 2.0, 3.0], [0.0, 0.0, 0.0]]), torch.zeros(2, 3)
+    mask = torch.tensor([[1.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
+    target[1] = float("nan")  # junk in rows nobody looks at
+    loss = per_seed_loss(pred, target, "mse", mask)
+    assert loss.item() == pytest.approx((1 + 9) / 2)
+    assert per_seed_loss(pred[:1], target[:1], "mse", torch.ones(1, 3)).item() == \
+        pytest.approx(per_seed_loss(pred[:1], target[:1], "mse").item())
+
+
+def test_return_potential_learns_the_observed_return(tiny_set, tmp_path):
+    config = small("dqn-embodied", 2, hyper={"v_role": "shaping", "v_target": "return"})
+    spec = ft.resolve_task(config.task)
+    runner = ft.Runner(config, spec, make_hyper(config.method, config.hyper),
+                       ft.open_pretrained(config.method, tiny_set.path))
+    for t in range(120):
+        runner.env_step(runner.act(t))
+    batch = runner.sample()
+    _, y_v = runner.agent.targets(batch)
+    assert torch.equal(y_v, batch["return_to_go"])  # no bootstrap: the stored return itself
+    assert batch["return_known"].sum() > 0
+    run, _ = ft.finetune(config, tiny_set.path, out=tmp_path / "r", quiet=True,
+                         tensorboard=False)
+    assert run.config["hyper"]["v_target"] == "return"
+    assert np.isfinite(run.metrics["final_v_loss"])
+
+
 # -- the count bonus -----------------------------------------------------------------------
 def test_bonus_by_hand():
     hyper = make_hyper("dqn", {"bonus": 1.0, "bonus_steps": 100, "bonus_over": "view",
@@ -195,6 +248,7 @@ BASE = ["finetune", "--task", "pickup-grey-box", "--steps", "200", "--eval-every
 
 @pytest.mark.parametrize("args,text", [
     (["--method", "dqn", "--hp", "v_role=shaping"], "v_role"),
+    (["--method", "dqn", "--hp", "v_target=return"], "v_target"),
     (["--method", "dqn", "--hp", "q_target_mix_steps=100"], "q_target_mix_steps"),
     (["--method", "dqn", "--hp", "bonus=-1"], "bonus=-1"),
     (["--method", "dqn", "--hp", "bonus=1", "--hp", "bonus_steps=-5"], "bonus_steps=-5"),
@@ -209,6 +263,18 @@ def test_bad_variant_input_is_one_line_exit_2_nothing_written(tmp_path, args, te
     assert result.exit_code == 2, result.output
     assert text in result.output and len(result.output.strip().splitlines()) == 1
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("hp,text", [
+    (["v_target=return"], "add --hp v_role=shaping"),
+    (["v_role=shaping", "v_target=mc"], "v_target=mc"),
+])
+def test_bad_v_target_is_one_line_exit_2_nothing_written(tiny_set, tmp_path, hp, text):
+    args = [a for h in hp for a in ("--hp", h)]
+    result = CliRunner().invoke(app, [*BASE, "--method", "dqn-embodied", "--set",
+                                      str(tiny_set.path), *args, "--out", str(tmp_path / "r")])
+    assert result.exit_code == 2 and text in result.output, result.output
+    assert len(result.output.strip().splitlines()) == 1 and not (tmp_path / "r").exists()
 
 
 def test_negative_T_on_dqn_embodied_is_refused(tiny_set, tmp_path):

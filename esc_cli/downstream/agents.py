@@ -212,8 +212,10 @@ class Agent:
         if h.v_role == "shaping":
             phi, phi_next = self.potential(batch["protos_all"]), self.potential(
                 batch["next_protos"])
-            return (shaped_q_target(reward, terminated, q_next, phi, phi_next, gamma, best),
-                    shaped_v_target(reward, terminated, q_next, phi_next, gamma, best))
+            y_q = shaped_q_target(reward, terminated, q_next, phi, phi_next, gamma, best)
+            if h.v_target == "return":  # the observed return-to-go: no bootstrap, no max
+                return y_q, batch["return_to_go"]
+            return y_q, shaped_v_target(reward, terminated, q_next, phi_next, gamma, best)
         v_of_proto = self.v_target_of_proto
         if h.v_role == "none":  # the control: V_proj's term replaced by 0
             v_of_proto = lambda keys: torch.zeros(keys.shape)  # noqa: E731
@@ -242,7 +244,8 @@ class Agent:
         losses = {"q_loss": q_loss.item() / len(reward)}
         if self.method == "dqn-embodied":
             e = self.v_vectors()[batch["protos"]]  # (N, B, d): Pi(x, a), or psi(x, a)
-            v_loss = per_seed_loss(self.v(e).squeeze(-1), y_v, h.loss)
+            v_loss = per_seed_loss(self.v(e).squeeze(-1), y_v, h.loss,
+                                   batch.get("return_known"))  # v_target=return: known rows
             self._step(self.v, self.v_opt, v_loss)
             losses["v_loss"] = v_loss.item() / len(reward)
         return losses

@@ -15,11 +15,12 @@ from esc_cli.base.configfields import added, recorded
 LOSSES = ("mse", "huber")
 OBS_ENCODINGS = ("raw", "onehot")
 V_ROLES = ("bootstrap", "shaping", "none")
+V_TARGETS = ("bootstrap", "return")  # what V_proj regresses onto (return: v_role=shaping only)
 BONUS_OVER = ("prototype", "random", "view")  # prototype and random need --set
 BONUS_SCOPES = ("run", "episode")
 # the variants of ours (issue 23): their fields, labelled "ours" wherever they are set
-VARIANT_FIELDS = ("q_target_mix_steps", "v_role", "bonus", "bonus_steps", "bonus_over",
-                  "bonus_scope")
+VARIANT_FIELDS = ("q_target_mix_steps", "v_role", "v_target", "bonus", "bonus_steps",
+                  "bonus_over", "bonus_scope")
 
 
 # -- hyperparameters: one dataclass per method ----------------------------------------------
@@ -79,6 +80,9 @@ class EmbodiedHyper(DQNHyper):
     # variants of ours (the defaults are Algorithm 2 exactly)
     q_target_mix_steps: int = added(0)  # beta falls linearly to 0 by this step (0: constant)
     v_role: str = added("bootstrap")  # where V_proj enters Q's target: bootstrap, shaping, none
+    # what V_proj regresses onto: bootstrap (its target from the target nets), or return (the
+    # observed discounted return-to-go of the pair's own training episode; v_role=shaping only)
+    v_target: str = added("bootstrap")
 
 
 @dataclass(frozen=True)
@@ -171,6 +175,11 @@ def _check_hyper(h: DQNHyper) -> None:
         if h.v_role == "shaping" and (h.q_target_mix != 1.0 or h.q_target_mix_steps):
             raise EscError("--hp v_role=shaping: Q's target is DQN's plus the shaping term, "
                            "so q_target_mix and q_target_mix_steps do not apply")
+        if h.v_target not in V_TARGETS:
+            raise EscError(f"--hp v_target={h.v_target}: must be one of {', '.join(V_TARGETS)}")
+        if h.v_target == "return" and h.v_role != "shaping":
+            raise EscError("--hp v_target=return: only the shaping potential learns from "
+                           "returns; add --hp v_role=shaping")
         if h.v_input not in V_INPUTS:
             raise EscError(f"--hp v_input={h.v_input}: must be one of {', '.join(V_INPUTS)}")
         if not 0.0 <= h.q_target_mix <= 1.0:

@@ -57,7 +57,9 @@ class Runner:
         self.views.ids(np.zeros((1, VIEW, VIEW, 3), np.uint8))  # featurise once: sizes known
         self.agent = Agent(method, hyper, self.seeds, self.views, self.texts, pretrained,
                            config.precision)
-        self.replay = Replay(n, min(hyper.buffer_size, config.steps))
+        self.learns_returns = method == "dqn-embodied" and hyper.v_target == "return"
+        self.replay = Replay(n, min(hyper.buffer_size, config.steps),
+                             returns=self.learns_returns)
         # each seed's own streams: exploration coins and random actions, replay sampling
         explore_rngs = [seed_rng(s, 1) for s in self.seeds]
         self.coin = np.stack([r.random(config.steps) for r in explore_rngs])  # (N, steps)
@@ -151,6 +153,9 @@ class Runner:
         self.replay.add(obs=self.obs_ids, next_obs=self.views.ids(next_obs), action=actions,
                         reward=rewards, terminated=terminated, text=self.text_ids,
                         next_text=self._text_ids(next_text), ended=ended)
+        if self.learns_returns:  # v_target=return: the ended episodes' returns-to-go
+            for i in np.flatnonzero(ended):
+                self.replay.close_episode(int(i), self.hyper.gamma)
         self.obs, self.text = obs_after, text_after
 
     def bonus_rewards(self, actions: np.ndarray) -> np.ndarray:
@@ -183,6 +188,9 @@ class Runner:
                     batch["protos_all"] = self.v_keys(b["obs"])  # (N, B, 6)
             if "discount" in b:
                 batch["discount"] = b["discount"]
+            if self.learns_returns:  # V_proj's target and which rows have one yet (N, B)
+                batch["return_to_go"] = b["return_to_go"]
+                batch["return_known"] = b["return_known"]
             return {**batch, "reward": b["reward"], "terminated": b["terminated"],
                     "action": b["action"]}
         return self._sample_er(rows)

@@ -114,15 +114,40 @@ class Replay:
     # what an n-step transition takes from its last step (the rest from its first)
     LAST_STEP = ("next_obs", "next_text", "terminated")
 
-    def __init__(self, n: int, capacity: int):
+    def __init__(self, n: int, capacity: int, returns: bool = False):
         self.n, self.capacity, self.size, self.pos = n, capacity, 0, 0
         self.data = {k: torch.zeros((n, capacity), dtype=t) for k, t in self.FIELDS.items()}
+        # with ``returns``: each row's discounted return-to-go, known once its episode ended
+        self.episode_steps = np.zeros(n, np.int64) if returns else None  # (N,) rows so far
+        if returns:
+            self.data["return_to_go"] = torch.zeros((n, capacity))
+            self.data["return_known"] = torch.zeros((n, capacity))
 
     def add(self, **values: np.ndarray) -> None:  # each (N,)
         for k, v in values.items():
             self.data[k][:, self.pos] = torch.as_tensor(v, dtype=self.FIELDS[k])
+        if self.episode_steps is not None:  # the row overwritten is not known until it ends
+            self.data["return_known"][:, self.pos] = 0.0
+            self.episode_steps += 1
         self.pos = (self.pos + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
+
+    def close_episode(self, seed: int, gamma: float) -> None:
+        """Seed ``seed``'s episode ended at the row just added: write each of its rows'
+        discounted return-to-go sum_k gamma^k r_{t+k} (to the episode's end, terminated or
+        timed out) and mark them known. Rows already overwritten (an episode longer than the
+        buffer) are skipped."""
+        length = int(min(self.episode_steps[seed], self.capacity))
+        rows = (self.pos - length + torch.arange(length)) % self.capacity  # (L,) oldest first
+        rewards = self.data["reward"][seed, rows].double().numpy()
+        returns = np.empty(length)
+        running = 0.0
+        for k in range(length - 1, -1, -1):  # G_t = r_t + gamma G_{t+1}, back from the end
+            running = rewards[k] + gamma * running
+            returns[k] = running
+        self.data["return_to_go"][seed, rows] = torch.from_numpy(returns).float()
+        self.data["return_known"][seed, rows] = 1.0
+        self.episode_steps[seed] = 0
 
     def sample(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
         """rows (N, B) int64 in [0, size) -> each field (N, B)."""
@@ -154,10 +179,12 @@ class Replay:
         return out
 
     def state(self) -> dict:
-        return {"data": self.data, "size": self.size, "pos": self.pos}
+        return {"data": self.data, "size": self.size, "pos": self.pos,
+                "episode_steps": self.episode_steps}
 
     def load_state(self, state: dict) -> None:
         self.data, self.size, self.pos = dict(state["data"]), state["size"], state["pos"]
+        self.episode_steps = state.get("episode_steps")
         if "ended" not in self.data:  # a checkpoint from before n-step returns
             self.data["ended"] = torch.zeros_like(self.data["reward"])
 
