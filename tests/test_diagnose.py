@@ -237,12 +237,20 @@ def test_shaped_sweeps_by_hand():
     torch.testing.assert_close(converged, q - phi[:, None] * (tab.pair_counts.view(3, 6) > 0))
 
 
+def test_returns_to_go_restart_at_each_episodes_end():
+    reward = np.array([1.0, 0.0, 2.0, 4.0, 1.0])
+    ended = np.array([0.0, 0.0, 1.0, 0.0, 1.0])  # episodes [0, 2] and [3, 4]
+    got = offline.returns_to_go(reward, ended, 0.5)
+    assert got.tolist() == [1.0 + 0.25 * 2.0, 1.0, 2.0, 4.5, 1.0]
+
+
 def test_diagnosis_reports_offline_shaping(tiny_set, tmp_path):
     art, _ = dg.diagnose(config(), tiny_set.path, out=tmp_path / "d", quiet=True)
     for k in offline.SHAPING_SWEEPS:
         for name in dg.SHAPING_POLICIES:
             assert 0.0 <= art.metrics[f"offline_success_{name}_k{k}"] <= 1.0
     assert "shaped by the set's V_proj (ours)" in dg.read_report(art)
+    assert "shaped by the set's mean returns (ours" in dg.read_report(art)
 
 
 def test_split_groups_by_hand():

@@ -57,7 +57,7 @@ from esc_cli.pretrain.networks import torch_threads
 RESULT_FILE = "diagnosis.json"
 REPORT_FILE = "diagnosis.md"
 POLICIES = ("embodied", "q", "random_groups", "identity")  # offline_success_<name>
-SHAPING_POLICIES = ("q", "shaping", "oracle_shaping")  # offline_success_<name>_k<sweeps>
+SHAPING_POLICIES = ("q", "shaping", "return_shaping", "oracle_shaping")  # ..._<name>_k<sweeps>
 
 
 @dataclass(frozen=True)
@@ -190,6 +190,7 @@ MD_ROWS = (
       for k in SHAPING_SWEEPS for name, label in (
           ("q", "tabular Q-iteration, unshaped"),
           ("shaping", "shaped by the set's V_proj (ours)"),
+          ("return_shaping", "shaped by the set's mean returns (ours, v_target=return)"),
           ("oracle_shaping", "shaped by the oracle potential over the set (ceiling)"))),
     ("offline_success_split", "Algorithm 2, each prototype split at its V_proj targets' "
      "median (ours)"),

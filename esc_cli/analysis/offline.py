@@ -49,6 +49,7 @@ class Replay:
     views: ViewTable  # distinct views with psi (V, 6, d) and Pi (V, 6) per view
     episodes: int
     successes: int  # episodes the uniform-random policy ended with the task's success
+    ended: np.ndarray | None = None  # (T,) float64: 1 where the episode ended (also timed out)
 
     @property
     def n_states(self) -> int:
@@ -65,7 +66,7 @@ def collect_replay(spec: TaskSpec, episodes: int, seed: int, views: ViewTable,
     env = TaskEnv(spec)
     rng = seed_rng(seed, 1)
     obs, next_obs, texts, next_texts = [], [], [], []
-    actions, rewards, terminals = [], [], []
+    actions, rewards, terminals, ends = [], [], [], []
     successes = 0
     for episode in range(episodes):
         view, text = env.reset(seed=episode_seed(seed, 2, episode))
@@ -79,6 +80,7 @@ def collect_replay(spec: TaskSpec, episodes: int, seed: int, views: ViewTable,
             actions.append(action)
             rewards.append(reward)
             terminals.append(term)
+            ends.append(term or trunc)
             next_obs.append(view2)
             next_texts.append(text2)
             view, text, done = view2, text2, term or trunc
@@ -96,7 +98,8 @@ def collect_replay(spec: TaskSpec, episodes: int, seed: int, views: ViewTable,
     return Replay(state=inverse[:t], action=np.array(actions, np.int64),
                   reward=np.array(rewards, np.float64), next_state=inverse[t:],
                   terminated=np.array(terminals, np.float64), state_view=rows[first],
-                  state_index=index, views=views, episodes=episodes, successes=successes)
+                  state_index=index, views=views, episodes=episodes, successes=successes,
+                  ended=np.array(ends, np.float64))
 
 
 # -- tabular iterations --------------------------------------------------------------------
@@ -191,24 +194,44 @@ def potentials(groups: torch.Tensor, group_values: torch.Tensor) -> torch.Tensor
     return group_values[groups].max(dim=1).values
 
 
+def group_means(tab: Tabular, groups: torch.Tensor, n_groups: int,
+                values: torch.Tensor) -> torch.Tensor:
+    """Each group's mean (G,) of ``values`` (T,) over the transitions whose (x, a) it holds."""
+    taken = groups.reshape(-1)[tab.pair]  # (T,)
+    counts = torch.bincount(taken, minlength=n_groups).double()
+    return scatter_mean(taken, values, counts, torch.zeros(n_groups, dtype=torch.float64))
+
+
 def oracle_group_values(tab: Tabular, reference: Solved, groups: torch.Tensor,
                         n_groups: int) -> torch.Tensor:
     """The ceiling of a potential over the set: each group's mean of Q*(x, a) over the
     transitions whose (x, a) it holds (the best a table over prototypes can know)."""
-    taken = groups.reshape(-1)[tab.pair]  # (T,)
-    counts = torch.bincount(taken, minlength=n_groups).double()
-    q_taken = reference.q.reshape(-1)[tab.pair]  # (T,) Q*(x, a)
-    return scatter_mean(taken, q_taken, counts, torch.zeros(n_groups, dtype=torch.float64))
+    return group_means(tab, groups, n_groups, reference.q.reshape(-1)[tab.pair])
+
+
+def returns_to_go(reward: np.ndarray, ended: np.ndarray, gamma: float) -> torch.Tensor:
+    """(T,) each transition's discounted return to its episode's end, the replay in episode
+    order: G_t = r_t + gamma (1 - ended_t) G_{t+1} (finetune's ``v_target=return`` target)."""
+    out = np.empty(len(reward))
+    running = 0.0
+    for t in range(len(reward) - 1, -1, -1):
+        running = reward[t] + gamma * (1.0 - ended[t]) * running
+        out[t] = running
+    return torch.from_numpy(out)
 
 
 def shaping_offline(spec: TaskSpec, tab: Tabular, replay: Replay, reference: Solved,
                     embodied: Solved, groups: torch.Tensor, config) -> dict:
     """Greedy success after ``SHAPING_SWEEPS`` sweeps: unshaped, shaped by the set's V_proj
-    (offline Algorithm 2's table), and shaped by the oracle potential over the same set."""
+    (offline Algorithm 2's table), by each group's mean return-to-go of the random policy
+    (``v_target=return``'s potential), and by the oracle potential over the same set."""
     n_groups = len(embodied.v)
     phis = {"q": None, "shaping": potentials(groups, embodied.v),
             "oracle_shaping": potentials(groups, oracle_group_values(tab, reference, groups,
                                                                      n_groups))}
+    if replay.ended is not None:
+        returns = returns_to_go(replay.reward, replay.ended, tab.gamma)
+        phis["return_shaping"] = potentials(groups, group_means(tab, groups, n_groups, returns))
     out = {}
     for sweeps in SHAPING_SWEEPS:
         for name, phi in phis.items():
