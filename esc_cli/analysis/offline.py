@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from esc_cli.downstream import tables
 from esc_cli.downstream.agents import dqn_target, embodied_q_target, embodied_v_target, shaping_term
 from esc_cli.downstream.tables import ViewTable
 from esc_cli.downstream.tasks import TaskEnv, TaskSpec
@@ -212,12 +213,7 @@ def oracle_group_values(tab: Tabular, reference: Solved, groups: torch.Tensor,
 def returns_to_go(reward: np.ndarray, ended: np.ndarray, gamma: float) -> torch.Tensor:
     """(T,) each transition's discounted return to its episode's end, the replay in episode
     order: G_t = r_t + gamma (1 - ended_t) G_{t+1} (finetune's ``v_target=return`` target)."""
-    out = np.empty(len(reward))
-    running = 0.0
-    for t in range(len(reward) - 1, -1, -1):
-        running = reward[t] + gamma * (1.0 - ended[t]) * running
-        out[t] = running
-    return torch.from_numpy(out)
+    return torch.from_numpy(tables.returns_to_go(reward, gamma, ended))
 
 
 def shaping_offline(spec: TaskSpec, tab: Tabular, replay: Replay, reference: Solved,

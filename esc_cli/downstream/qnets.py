@@ -223,14 +223,11 @@ def per_seed_loss(pred: torch.Tensor, target: torch.Tensor, loss: str = "mse",
     """Sum over seeds of each seed's mean loss: ``mse``, or ``huber`` (smooth L1, delta 1,
     as SB3's and Dopamine's DQN); pred, target (N, B). With ``mask`` (N, B) of 0/1, each
     seed's mean is over its rows marked 1 (a seed with none adds 0)."""
-    if mask is not None:
-        if loss == "huber":
-            each = torch.nn.functional.smooth_l1_loss(pred, target, reduction="none")
-        else:
-            each = (pred - target).square()
-        each = torch.where(mask > 0, each, torch.zeros(()))  # a masked row's target may be junk
-        return (each.sum(dim=1) / mask.sum(dim=1).clamp(min=1.0)).sum()
     if loss == "huber":
-        return torch.nn.functional.smooth_l1_loss(pred, target, reduction="none").mean(
-            dim=1).sum()
-    return per_seed_mse(pred, target)
+        each = torch.nn.functional.smooth_l1_loss(pred, target, reduction="none")
+    else:
+        each = (pred - target).square()
+    if mask is None:
+        return each.mean(dim=1).sum()
+    each = torch.where(mask > 0, each, torch.zeros(()))  # a masked row's target may be junk
+    return (each.sum(dim=1) / mask.sum(dim=1).clamp(min=1.0)).sum()

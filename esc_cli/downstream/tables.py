@@ -105,6 +105,19 @@ def sf_projector(sf, projection):
 
 
 # -- replay ------------------------------------------------------------------------------
+def returns_to_go(reward: np.ndarray, gamma: float, ended: np.ndarray | None = None
+                  ) -> np.ndarray:
+    """(T,) each step's discounted return to its episode's end, steps in episode order:
+    G_t = r_t + gamma (1 - ended_t) G_{t+1}; without ``ended``, one episode ending at T."""
+    out = np.empty(len(reward))
+    running = 0.0
+    for t in range(len(reward) - 1, -1, -1):  # back from the end
+        alive = 1.0 if ended is None else 1.0 - ended[t]
+        running = reward[t] + gamma * alive * running
+        out[t] = running
+    return out
+
+
 class Replay:
     """N seeds' replay buffers as (N, capacity) tensors; all seeds fill in lockstep."""
 
@@ -139,12 +152,7 @@ class Replay:
         buffer) are skipped."""
         length = int(min(self.episode_steps[seed], self.capacity))
         rows = (self.pos - length + torch.arange(length)) % self.capacity  # (L,) oldest first
-        rewards = self.data["reward"][seed, rows].double().numpy()
-        returns = np.empty(length)
-        running = 0.0
-        for k in range(length - 1, -1, -1):  # G_t = r_t + gamma G_{t+1}, back from the end
-            running = rewards[k] + gamma * running
-            returns[k] = running
+        returns = returns_to_go(self.data["reward"][seed, rows].double().numpy(), gamma)
         self.data["return_to_go"][seed, rows] = torch.from_numpy(returns).float()
         self.data["return_known"][seed, rows] = 1.0
         self.episode_steps[seed] = 0
