@@ -2,6 +2,11 @@
 visits: Phi(x), max_a Q(x, a), Q + Phi, and the task's return-to-go actually observed.
 
     python examples/shaping_potential.py RUN --set SET [--episodes 30] [--seed 0]
+    python examples/shaping_potential.py DQN_RUN [--episodes 30] [--seed 0]
+
+A ``dqn`` run (no ``--set``) is measured the same way with Phi = 0: its Q's own bias
+against the observed return-to-go, the reference a shaped run's bias is read against
+(``argmax_v_differs`` and the prototype counts are then null).
 
 With ``v_role=shaping`` Q learns DQN's target plus F = gamma^K Phi(x_{t+K}) - Phi(x_t),
 Phi(x) = max_a V_proj(Pi(x, a)), so Q learns Q* - Phi and Q + Phi should approximate the
@@ -43,9 +48,12 @@ from greedy_actions import load_runner  # noqa: E402 (examples/, next to this on
 EVAL_EPSILON = 0.05
 
 
-def shaping_runner(run_path: Path, set_path: Path):
-    """greedy_actions' Runner (Q holds the run's weights), its V_proj (and target) too."""
+def shaping_runner(run_path: Path, set_path: Path | None):
+    """greedy_actions' Runner (Q holds the run's weights), its V_proj (and target) too; a
+    dqn run's Runner as it is (it has no potential)."""
     runner = load_runner(run_path, set_path)
+    if runner.config.method == "dqn":
+        return runner
     if runner.config.method != "dqn-embodied" or runner.hyper.v_input != "prototype":
         raise SystemExit(f"error: {run_path}: needs a dqn-embodied run with V_proj over "
                          "prototypes")
@@ -64,6 +72,10 @@ def evaluate_views(runner, obs: np.ndarray, texts: list[str]) -> dict[str, np.nd
     obs_ids = torch.from_numpy(runner.views.ids(obs))  # (N,)
     text_ids = torch.from_numpy(runner._text_ids(texts))  # (N,)
     q = agent.q(agent.inputs(None, obs_ids[:, None], text_ids[:, None]))[:, 0]  # (N, 6)
+    if runner.config.method == "dqn":  # Phi = 0, no prototypes
+        n = q.shape[0]
+        return {"q": q.numpy(), "phi": np.zeros(n, np.float32), "v_argmax": np.full(n, -1),
+                "keys": np.full((n, 6), -1)}
     keys = runner.v_keys(obs_ids)  # (N, 6): prototype of Pi(x, a) for each action
     phi = agent.potential(keys[:, None, :])[:, 0]  # (N,)
     v = agent.v_target_of_proto(keys)  # (N, 6): V_proj(Pi(x, a))
@@ -127,32 +139,35 @@ def error(estimate: np.ndarray, target: np.ndarray) -> dict[str, float]:
     return {"bias": round(float(diff.mean()), 3), "mae": round(float(np.abs(diff).mean()), 3)}
 
 
-def summarise(seed: int, row: dict) -> dict:
+def summarise(seed: int, row: dict, shaped: bool) -> dict:
     phi, max_q = np.array(row["phi"]), np.array(row["max_q"])  # (T,) over visited views
     ret = np.array(row["return_to_go"])  # (T,)
     return {"seed": seed, "views": len(phi), "success": round(float(np.mean(row["success"])), 3),
             "phi": spread(phi), "max_q": spread(max_q), "q_plus_phi": spread(max_q + phi),
             "return_to_go": spread(ret), "error_q_plus_phi": error(max_q + phi, ret),
             "error_phi": error(phi, ret),
-            "argmax_v_differs": round(float(np.mean(row["v_differs"])), 3),
-            "prototypes_taken": len(set(row["taken"])),
-            "prototypes_all_pairs": len(set(row["all_pairs"]))}
+            "argmax_v_differs": round(float(np.mean(row["v_differs"])), 3) if shaped else None,
+            "prototypes_taken": len(set(row["taken"])) if shaped else None,
+            "prototypes_all_pairs": len(set(row["all_pairs"])) if shaped else None}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("run", type=Path)
-    parser.add_argument("--set", type=Path, required=True)
+    parser.add_argument("--set", type=Path, help="the run's set (dqn-embodied)")
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0, help="the episodes' stream")
     args = parser.parse_args()
     with torch_threads(1):
         runner = shaping_runner(args.run, args.set)
         rows = play(runner, args.episodes, args.seed)
-    per_seed = [summarise(s, row) for s, row in zip(runner.seeds, rows, strict=True)]
-    print(json.dumps({"run": str(args.run), "v_role": runner.hyper.v_role,
+    shaped = runner.config.method != "dqn"
+    per_seed = [summarise(s, row, shaped) for s, row in zip(runner.seeds, rows, strict=True)]
+    print(json.dumps({"run": str(args.run), "method": runner.config.method,
+                      "v_role": getattr(runner.hyper, "v_role", None),
                       "episodes_per_seed": args.episodes, "eval_epsilon": EVAL_EPSILON,
-                      "gamma": runner.hyper.gamma, "prototypes_total": len(runner.agent.prototypes),
+                      "gamma": runner.hyper.gamma,
+                      "prototypes_total": len(runner.agent.prototypes) if shaped else None,
                       "per_seed": per_seed}))
 
 

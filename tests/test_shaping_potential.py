@@ -43,3 +43,24 @@ def test_shaping_potential_reports_phi_q_and_returns_per_seed(tiny_set, tmp_path
                    - (seed["phi"]["mean"] - seed["return_to_go"]["mean"])) < 0.01
         assert 0.0 <= seed["argmax_v_differs"] <= 1.0
         assert 1 <= seed["prototypes_taken"] <= seed["prototypes_all_pairs"] <= 12
+
+
+def test_shaping_potential_measures_a_dqn_runs_q_with_phi_zero(tmp_path):
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, [
+        "finetune", "--task", "put-near", "--room-size", "6", "--boxes", "1",
+        "--method", "dqn", "--seeds", "2", "--steps", "300", "--eval-every", "300",
+        "--eval-episodes", "2", "--hp", "learning_starts=50", "--hp", "hidden=16",
+        "--hp", "target_network_frequency=100", "--no-tensorboard", "--out", str(out),
+        "--json"])
+    assert result.exit_code == 0, result.output
+    shown = subprocess.run([sys.executable, str(SCRIPT), str(out), "--episodes", "2"],
+                           capture_output=True, text=True, check=True)
+    report = json.loads(shown.stdout)
+    assert report["method"] == "dqn" and report["prototypes_total"] is None
+    for seed in report["per_seed"]:
+        assert seed["phi"] == {"mean": 0.0, "min": 0.0, "max": 0.0}
+        assert seed["q_plus_phi"] == seed["max_q"]  # Phi = 0: Q's own bias
+        assert abs(seed["error_q_plus_phi"]["bias"]
+                   - (seed["max_q"]["mean"] - seed["return_to_go"]["mean"])) < 0.01
+        assert seed["argmax_v_differs"] is None and seed["prototypes_taken"] is None
