@@ -48,11 +48,16 @@ from greedy_actions import load_runner  # noqa: E402 (examples/, next to this on
 EVAL_EPSILON = 0.05
 
 
+def has_potential(runner) -> bool:
+    """Whether the run is shaped (dqn-embodied); a dqn run is read with Phi = 0."""
+    return runner.config.method != "dqn"
+
+
 def shaping_runner(run_path: Path, set_path: Path | None):
     """greedy_actions' Runner (Q holds the run's weights), its V_proj (and target) too; a
     dqn run's Runner as it is (it has no potential)."""
     runner = load_runner(run_path, set_path)
-    if runner.config.method == "dqn":
+    if not has_potential(runner):
         return runner
     if runner.config.method != "dqn-embodied" or runner.hyper.v_input != "prototype":
         raise SystemExit(f"error: {run_path}: needs a dqn-embodied run with V_proj over "
@@ -72,7 +77,7 @@ def evaluate_views(runner, obs: np.ndarray, texts: list[str]) -> dict[str, np.nd
     obs_ids = torch.from_numpy(runner.views.ids(obs))  # (N,)
     text_ids = torch.from_numpy(runner._text_ids(texts))  # (N,)
     q = agent.q(agent.inputs(None, obs_ids[:, None], text_ids[:, None]))[:, 0]  # (N, 6)
-    if runner.config.method == "dqn":  # Phi = 0, no prototypes
+    if not has_potential(runner):  # Phi = 0, no prototypes
         n = q.shape[0]
         return {"q": q.numpy(), "phi": np.zeros(n, np.float32), "v_argmax": np.full(n, -1),
                 "keys": np.full((n, 6), -1)}
@@ -161,7 +166,7 @@ def main() -> None:
     with torch_threads(1):
         runner = shaping_runner(args.run, args.set)
         rows = play(runner, args.episodes, args.seed)
-    shaped = runner.config.method != "dqn"
+    shaped = has_potential(runner)
     per_seed = [summarise(s, row, shaped) for s, row in zip(runner.seeds, rows, strict=True)]
     print(json.dumps({"run": str(args.run), "method": runner.config.method,
                       "v_role": getattr(runner.hyper, "v_role", None),
