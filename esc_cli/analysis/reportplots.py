@@ -25,8 +25,24 @@ def colour_of(methods: dict) -> dict[str, tuple]:
     return colours
 
 
+def legend_columns(labels: list[str]) -> int:
+    """Columns for a legend below the axes that stays inside the figure: three for short
+    labels, fewer as the longest label grows (an ablation's label spells out its fields)."""
+    longest = max((len(label) for label in labels), default=0)
+    return 3 if longest <= 32 else 2 if longest <= 48 else 1
+
+
 def plot_curves(path: Path, task: str, methods: dict, threshold: float) -> None:
     """curves.png: mean success against steps per method, its bootstrap interval as a band."""
+    import matplotlib.pyplot as plt
+
+    fig = curves_figure(task, methods, threshold)
+    fig.savefig(path, metadata={"Software": None})
+    plt.close(fig)
+
+
+def curves_figure(task: str, methods: dict, threshold: float):
+    """The figure of :func:`plot_curves`, not yet saved."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -57,9 +73,10 @@ def plot_curves(path: Path, task: str, methods: dict, threshold: float) -> None:
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))
     ax.grid(alpha=0.3)
     # below the axes, so it never hides a curve
-    fig.legend(loc="outside lower center", ncol=3, fontsize=9, frameon=False)
-    fig.savefig(path, metadata={"Software": None})
-    plt.close(fig)
+    labels = ax.get_legend_handles_labels()[1]
+    fig.legend(loc="outside lower center", ncol=legend_columns(labels), fontsize=9,
+               frameon=False)
+    return fig
 
 
 def plot_profiles(path: Path, task: str, methods: dict) -> None:
