@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from esc_cli.analysis.report import MethodCurves
-from esc_cli.analysis.reportplots import curves_figure, legend_columns
+from esc_cli.analysis.reportplots import colour_of, curves_figure, legend_columns
+from esc_cli.analysis.runlabels import METHOD_ORDER
 
 STUDY_LABELS = [  # put-near's labels in studies/variants-verdict.toml's report
     "random", "dqn",
@@ -45,3 +46,10 @@ def test_the_legend_lies_inside_the_figure(labels):
         assert legend.y0 >= figure.y0 and legend.y1 <= figure.y1
     finally:
         plt.close(fig)
+
+
+def test_the_methods_and_twelve_more_labels_get_distinct_colours():
+    labels = list(METHOD_ORDER) + [f"dqn[bonus={k}]" for k in range(12)]
+    colours = colour_of(dict.fromkeys(labels))
+    assert len(set(colours.values())) == len(labels)
+    assert colour_of({"dqn": None, "other": None})["dqn"] == colours["dqn"]  # dqn keeps its own

@@ -11,14 +11,21 @@ import numpy as np
 from esc_cli.analysis import stats
 from esc_cli.analysis.runlabels import CONFIDENCE, METHOD, METHOD_ORDER
 
+# after tab10's spare four: colours that no tab10 colour resembles
+FAR_FROM_TAB10 = ("#1b9e77", "#7570b3", "#000000", "#66a61e", "#e6ab02", "#a6cee3",
+                  "#fb9a99", "#6a3d9a")
+
 
 def colour_of(methods: dict) -> dict[str, tuple]:
     """Each label's line colour: the five methods keep theirs in every plot; ablation
-    variants and other methods take the next unused colours in table order."""
+    variants and other methods take the next unused colours in table order (distinct for
+    the first twelve of them)."""
     from matplotlib import colormaps
+    from matplotlib.colors import to_rgb
 
     palette = colormaps["tab10"].colors
-    colours, spare = {}, iter(palette[len(METHOD_ORDER):] * 4)
+    extra = palette[len(METHOD_ORDER):] + tuple(map(to_rgb, FAR_FROM_TAB10))  # 12, distinct
+    colours, spare = {}, iter(extra * 4)
     for label in methods:
         colours[label] = (palette[METHOD_ORDER.index(label)] if label in METHOD_ORDER
                           else next(spare))
