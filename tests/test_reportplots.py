@@ -33,6 +33,7 @@ def test_legend_columns_fall_as_labels_grow():
 
 
 @pytest.mark.parametrize("labels", [["dqn", "er", "dqn-vae", "dqn-no-text", "dqn-embodied"],
+                                    ["W" * 37, "M" * 37, "dqn"],  # 47 with " (3 seeds)": 2
                                     STUDY_LABELS])
 def test_the_legend_lies_inside_the_figure(labels):
     import matplotlib.pyplot as plt

@@ -17,9 +17,9 @@ FAR_FROM_TAB10 = ("#1b9e77", "#7570b3", "#000000", "#66a61e", "#e6ab02", "#a6cee
 
 
 def colour_of(methods: dict) -> dict[str, tuple]:
-    """Each label's line colour: the five methods keep theirs in every plot; ablation
-    variants and other methods take the next unused colours in table order (distinct for
-    the first twelve of them)."""
+    """Each label's line colour: the methods (random included) keep theirs in every plot;
+    ablation variants and other labels take the next unused colours in table order
+    (distinct for the first twelve of them)."""
     from matplotlib import colormaps
     from matplotlib.colors import to_rgb
 
