@@ -326,6 +326,25 @@ def test_the_papers_claims_are_judged_by_evals_rule(tmp_path):
     assert claims["er worse than dqn"]["verdict"] == "holds"
 
 
+def test_a_claim_with_methods_not_run_is_judged_only_once_settled(tmp_path):
+    root = tmp_path / "runs"
+    # no er: dqn-embodied is behind dqn, so "dqn-embodied best" already does not hold;
+    # dqn-vae is behind every method present, but er could still change "dqn-vae worst"
+    finals = {"dqn-embodied": 0.25, "dqn": 0.75, "dqn-vae": 0.0, "dqn-no-text": 0.75}
+    paths = [make_run(root, m, [[0, 0, 0, final]] * 10).path for m, final in finals.items()]
+    out = tmp_path / "r"
+    result = invoke_eval("--runs", *paths, "--out", out)
+    assert result.exit_code == 0, result.output
+    claims = json.loads((out / "summary.json").read_text())["claims"]
+    assert sorted(claims) == ["dqn-embodied best", "dqn-no-text fails"]
+    best = claims["dqn-embodied best"]
+    assert best["verdict"] == "does not hold" and best["missing"] == ["er"]
+    assert sorted(best["pairs"]) == ["dqn", "dqn-no-text", "dqn-vae"]
+    assert "missing" not in claims["dqn-no-text fails"]
+    md = (out / "summary.md").read_text()
+    assert "| dqn-embodied best | does not hold | " in md and "; not run: er |" in md
+
+
 def test_a_claim_does_not_hold_when_one_comparison_goes_the_other_way():
     from esc_cli.analysis.claims import judge
     assert judge(["ahead", "ahead"], "ahead") == "holds"

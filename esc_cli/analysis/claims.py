@@ -14,6 +14,9 @@ probability-of-improvement interval above 0.5 and the final-success intervals ap
 A claim *holds* when every comparison goes its way, *does not hold* when one goes the
 other way, and is *not distinguishable* otherwise (``too few seeds`` below eval's floor).
 Only the five methods themselves take part; ablation variants (``method[...]``) do not.
+While some of the methods a claim compares with are not run, it is judged only once the
+present comparisons already settle it (one of them goes the other way: *does not hold*
+whatever the missing ones show); it then lists the missing methods (``missing``).
 """
 
 from __future__ import annotations
@@ -48,7 +51,8 @@ def judge(verdicts: list[str], direction: str) -> str:
 
 def paper_claims(success_final: dict, summaries: dict, bootstrap_samples: int,
                  rng_for, compare, min_seeds: int) -> dict[str, dict]:
-    """Each claim whose methods are all present: its pairs and its verdict.
+    """Each claim whose methods are all present, or already contradicted by the present
+    ones: its pairs, its verdict and (when some are not run) the ``missing`` methods.
 
     ``success_final[m]`` is method m's final success per seed (seeds,); ``summaries[m]``
     its summary (final success and interval, seeds); ``rng_for(name)`` the bootstrap
@@ -58,16 +62,21 @@ def paper_claims(success_final: dict, summaries: dict, bootstrap_samples: int,
     claims = {}
     for claim, (method, direction, against) in CLAIMS.items():
         others = [m for m in (against or FIVE) if m != method]
-        if method not in summaries or not all(m in summaries for m in others):
+        present = [m for m in others if m in summaries]
+        if method not in summaries or not present:
             continue
         pairs = {}
-        for other in others:
+        for other in present:
             p = stats.prob_improvement(success_final[method], success_final[other],
                                        bootstrap_samples, rng_for(f"{method}>{other}"))
             pairs[other] = {"verdict": compare(summaries[method], summaries[other], p, min_seeds),
                             "prob_improvement": p}
+        verdict = judge([v["verdict"] for v in pairs.values()], direction)
+        missing = [m for m in others if m not in summaries]
+        if missing and verdict != "does not hold":
+            continue  # the missing comparisons could still change it
         claims[claim] = {"method": method, "claimed": direction, "pairs": pairs,
-                         "verdict": judge([v["verdict"] for v in pairs.values()], direction)}
+                         "verdict": verdict, **({"missing": missing} if missing else {})}
     return claims
 
 
@@ -81,6 +90,8 @@ def claims_markdown(claims: dict[str, dict]) -> list[str]:
                  f"{v['prob_improvement']['value']:.2f} [{v['prob_improvement']['ci_low']:.2f}"
                  f", {v['prob_improvement']['ci_high']:.2f}])"
                  for other, v in c["pairs"].items()]
+        if c.get("missing"):
+            parts.append(f"not run: {', '.join(c['missing'])}")
         verdict = c["verdict"] + (" (on the floor: dqn is not ahead of random)"
                                   if c.get("on_the_floor") else "")
         rows.append(f"| {claim} | {verdict} | {'; '.join(parts)} |")
