@@ -211,6 +211,14 @@ def test_a_study_stopped_by_sigterm_resumes_and_keeps_its_runs(tiny_set, tmp_pat
     assert "interrupted (SIGTERM)" in err and "Traceback" not in err
     stopped = states(file, tmp_path)
     assert "partial" in stopped.values() and "complete" not in stopped.values()
+    # a partial run says the step its checkpoint holds, and the estimate counts only the rest
+    with contextlib.chdir(tmp_path):
+        listed = json.loads(CliRunner().invoke(app, ["study", "status", str(file),
+                                                     "--json"]).output)["runs"]
+    steps = [r["step"] for r in listed if r["state"] == "partial" and r["step"] is not None]
+    assert steps and all(s in (500, 1000) for s in steps), listed  # checkpointed evaluations
+    shown = esc("study", "status", file, cwd=tmp_path).stdout
+    assert f"partial at {steps[0]:,} of 1,500" in shown
     assert not (tmp_path / "kept" / "runs" / "put-near").exists() or not any(
         (tmp_path / "kept" / "runs" / "put-near").iterdir())
 
@@ -222,6 +230,7 @@ def test_a_study_stopped_by_sigterm_resumes_and_keeps_its_runs(tiny_set, tmp_pat
         run = open_artifact(kept / "runs" / "put-near" / arm, kind="run")
         assert run.manifest["runtime"]["weights"] is False and verify_one(run.path).ok
         assert (work / arm / "model.safetensors").is_file()  # the full run stays in artifacts/
+        assert not (work / arm / "progress.json").exists()  # the partial's own file
 
 
 def test_kept_runs_are_read_back_without_the_full_runs(tiny_set, tmp_path, reference):

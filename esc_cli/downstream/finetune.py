@@ -28,6 +28,8 @@ here the loop (:func:`train`) and the stage around it.
 from __future__ import annotations
 
 import csv
+import json
+import os
 import time
 from pathlib import Path
 
@@ -69,6 +71,7 @@ from esc_cli.pretrain.networks import torch_threads
 from esc_cli.pretrain.vae import save_checkpoint
 
 CHECKPOINT = "checkpoint.pt"
+PROGRESS = "progress.json"  # beside the checkpoint: {"step": N, "steps": total}
 
 
 def train(runner: Runner, on_eval=None, on_step=None, on_checkpoint=None
@@ -243,6 +246,22 @@ def commit_run(writer: ArtifactWriter, rows: list[tuple], weights: dict[str, tor
     return writer.commit()
 
 
+def save_progress(partial: Path, step: int, steps: int) -> None:
+    """The step the partial run's checkpoint holds, for ``esc study status`` (a small file,
+    so reading it does not load the checkpoint)."""
+    tmp = partial / (PROGRESS + ".tmp")
+    tmp.write_text(json.dumps({"step": step, "steps": steps}))
+    os.replace(tmp, partial / PROGRESS)
+
+
+def read_progress(partial: Path) -> int | None:
+    """The step a partial run can resume from, if it has written one."""
+    try:
+        return int(json.loads((partial / PROGRESS).read_text())["step"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pretrained,
          writer: ArtifactWriter, quiet: bool, resume: bool, on_progress=None,
          tensorboard: bool = True) -> tuple[Artifact, bool]:
@@ -254,6 +273,7 @@ def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pr
         runner.restore(torch.load(checkpoint, weights_only=False))
     else:
         checkpoint.unlink(missing_ok=True)  # a stale one must not be resumed later
+        (partial / PROGRESS).unlink(missing_ok=True)
     log = ScalarLog(partial, tensorboard, resume_step=runner.step)
     run_log = RunLog(runner, log)
     try:
@@ -279,12 +299,16 @@ def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pr
                     if on_progress is not None:
                         on_progress(step, text)
 
-            rows, metrics = train(runner, on_eval, on_step, on_checkpoint=lambda: save_checkpoint(
-                checkpoint, runner.checkpoint()))
+            def on_checkpoint():
+                save_checkpoint(checkpoint, runner.checkpoint())
+                save_progress(partial, runner.step, config.steps)
+
+            rows, metrics = train(runner, on_eval, on_step, on_checkpoint)
         weights = runner.agent.weights()
     except BaseException:
         if not checkpoint.is_file():
             writer.abandon()  # nothing worth resuming: leave nothing
         raise  # a checkpoint stays in the partial directory for --resume
     checkpoint.unlink(missing_ok=True)
+    (partial / PROGRESS).unlink(missing_ok=True)
     return commit_run(writer, rows, weights, runner.seeds, metrics, runner.extra_rows), False

@@ -40,7 +40,7 @@ from esc_cli.base.console import console
 from esc_cli.base.keep import keep_curves
 from esc_cli.base.raysession import check_backend, import_ray
 from esc_cli.base.writelock import holder
-from esc_cli.downstream.finetune import prepare_run
+from esc_cli.downstream.finetune import prepare_run, read_progress
 from esc_cli.runners.scheduler import Job, run_local, run_ray
 from esc_cli.runners.studyfile import Cell, Study, picks
 
@@ -59,11 +59,12 @@ class Row:
     state: str
     path: Path  # the complete run (kept or full), else where it will be kept
     writer: int | None = None  # partial: the pid of the live process writing it, if any
+    step: int | None = None  # partial: the env step its checkpoint holds, if it says
 
     def as_json(self) -> dict:
         return {"task": self.cell.task, "arm": self.cell.arm, "part": self.cell.part,
                 "id": self.cell.id, "state": self.state, "path": str(self.path),
-                "writer": self.writer}
+                "writer": self.writer, "step": self.step}
 
 
 def _run_at(path: Path, cell: Cell, study: Study) -> Artifact | None:
@@ -117,7 +118,8 @@ def _row(cell: Cell, study: Study) -> Row:
     if run is not None:
         return Row(cell, "complete", run.path)
     if _partial_id(cell.work) == cell.id:
-        return Row(cell, "partial", cell.kept, holder(partial_dir(cell.work)))
+        partial = partial_dir(cell.work)
+        return Row(cell, "partial", cell.kept, holder(partial), read_progress(partial))
     return Row(cell, "missing", cell.kept)
 
 
@@ -135,9 +137,10 @@ def measured_rates(rows: list[Row]) -> dict[str, float]:
 
 
 def estimates(rows: list[Row]) -> dict[str, float]:
-    """Seconds each run not complete still needs (a partial run counted whole)."""
+    """Seconds each run not complete still needs (a partial run from its checkpoint's step,
+    or whole where it has not said one)."""
     rates = measured_rates(rows)
-    return {row.cell.key: row.cell.config.steps * row.cell.config.seeds
+    return {row.cell.key: (row.cell.config.steps - (row.step or 0)) * row.cell.config.seeds
             / rates.get(row.cell.config.method, DEFAULT_RATES[row.cell.config.method])
             for row in rows if row.state != "complete"}
 
@@ -170,6 +173,8 @@ def grid_table(study: Study, rows: list[Row], remaining: dict[str, float] | None
     for row in rows:
         style = STATE_STYLE[row.state]
         writing = "" if row.writer is None else f" (pid {row.writer or '?'} writing)"
+        if row.step is not None:
+            writing = f" at {row.step:,} of {row.cell.config.steps:,}" + writing
         arm = row.cell.arm + (f" {row.cell.part}" if row.cell.part else "")
         cells = [row.cell.task, arm, row.cell.id[:12],
                  f"[{style}]{row.state}{writing}[/{style}]", str(row.path)]
