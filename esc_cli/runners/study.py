@@ -172,12 +172,12 @@ def grid_table(study: Study, rows: list[Row], remaining: dict[str, float] | None
         table.add_column("estimate", justify="right")
     for row in rows:
         style = STATE_STYLE[row.state]
-        writing = "" if row.writer is None else f" (pid {row.writer or '?'} writing)"
-        if row.step is not None:
-            writing = f" at {row.step:,} of {row.cell.config.steps:,}" + writing
+        detail = "" if row.step is None else f" at {row.step:,} of {row.cell.config.steps:,}"
+        if row.writer is not None:
+            detail += f" (pid {row.writer or '?'} writing)"
         arm = row.cell.arm + (f" {row.cell.part}" if row.cell.part else "")
         cells = [row.cell.task, arm, row.cell.id[:12],
-                 f"[{style}]{row.state}{writing}[/{style}]", str(row.path)]
+                 f"[{style}]{row.state}{detail}[/{style}]", str(row.path)]
         if remaining is not None:
             left = remaining.get(row.cell.key)
             cells.append("-" if left is None else _duration(left))
