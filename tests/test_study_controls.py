@@ -59,3 +59,23 @@ def test_an_arm_ahead_of_its_controls_meets_the_goal_and_one_matched_does_not(tm
     assert f"| variant | control-same | {nd} | {nd} | yes | no | no |" in table
     assert "| alone | control-low | ahead | ahead | yes | yes | yes |" in table
     assert "| dqn | late | not complete | not complete | yes | - | - |" in table
+
+
+def test_the_study_table_marks_an_arm_of_ours():
+    """Issue 23: a variant is labelled as ours in every report, the study's table included."""
+    from esc_cli.analysis.runlabels import shown
+    from esc_cli.runners.studyreport import study_markdown
+
+    numbers = {"seeds": 16, "final_success": 0.9, "ci_low": 0.8, "ci_high": 1.0, "iqm": 0.9,
+               "iqm_ci_low": 0.8, "iqm_ci_high": 1.0, "auc": 0.7, "auc_ci_low": 0.6,
+               "auc_ci_high": 0.8}
+    mix = "dqn-embodied[q_target_mix=0.5,q_target_mix_steps=50000]"
+    arms = {"dqn": {"label": "dqn", **numbers},
+            "dqn-embodied": {"label": "dqn-embodied", **numbers},
+            "mix-annealed": {"label": mix, **numbers}}
+    result = {"study": "s", "file": "s.toml",
+              "tasks": {"goal": {"report": "r", "arms": arms, "missing": []}}}
+    table = study_markdown(result)
+    assert f"| mix-annealed | {mix} (ours) | 16 |" in table
+    assert "| dqn-embodied | dqn-embodied | 16 |" in table  # the paper's method is not ours
+    assert shown("dqn[n_step=3]") == "dqn[n_step=3]"  # a protocol option is not ours either

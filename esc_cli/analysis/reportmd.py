@@ -4,7 +4,7 @@ the pipeline and ``esc study`` can print a report they did not compute)."""
 from __future__ import annotations
 
 from esc_cli.analysis.claims import claims_markdown
-from esc_cli.analysis.runlabels import BASELINE, CONFIDENCE, METHOD, RANDOM, is_ours
+from esc_cli.analysis.runlabels import BASELINE, CONFIDENCE, METHOD, RANDOM, shown
 from esc_cli.analysis.verdicts import comparisons
 
 
@@ -23,9 +23,8 @@ def markdown_table(summary: dict) -> str:
     ]
     for method, s in summary["methods"].items():
         reached = "never" if s["steps_to_threshold"] is None else f"{s['steps_to_threshold']:,}"
-        name = f"{method} (ours)" if is_ours(method) else method
         rows.append(
-            f"| {name} | {s['seeds']} | {s['final_success']:.3f} "
+            f"| {shown(method)} | {s['seeds']} | {s['final_success']:.3f} "
             f"| {_interval(s['ci_low'], s['ci_high'])} | {s['iqm']:.3f} "
             f"| {_interval(s['iqm_ci_low'], s['iqm_ci_high'])} | {s['auc']:.3f} "
             f"| {_interval(s['auc_ci_low'], s['auc_ci_high'])} | {reached} |"

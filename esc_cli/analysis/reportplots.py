@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from esc_cli.analysis import stats
-from esc_cli.analysis.runlabels import CONFIDENCE, METHOD, METHOD_ORDER
+from esc_cli.analysis.runlabels import CONFIDENCE, METHOD, METHOD_ORDER, shown
 
 # after tab10's spare four: colours that no tab10 colour resembles
 FAR_FROM_TAB10 = ("#1b9e77", "#7570b3", "#000000", "#66a61e", "#e6ab02", "#a6cee3",
@@ -64,7 +64,7 @@ def curves_figure(task: str, methods: dict, threshold: float):
         marker = "o" if len(curves.steps) <= 30 else None  # dots only where they can be told apart
         (line,) = ax.plot(curves.steps, st["mean"], marker=marker, markersize=3,
                           linewidth=2.2 if method == METHOD else 1.5, color=colour,
-                          label=f"{method} ({len(curves.seeds)} seeds)")
+                          label=f"{shown(method)} ({len(curves.seeds)} seeds)")
         ax.fill_between(curves.steps, st["ci_low"], st["ci_high"], color=line.get_color(),
                         alpha=0.2, linewidth=0)
     ax.axhline(threshold, color="grey", linestyle="--", linewidth=1,
@@ -101,7 +101,7 @@ def plot_profiles(path: Path, task: str, methods: dict) -> None:
         colour = colours[method]
         ax.step(taus, stats.performance_profile(curves.success[:, -1], taus), where="post",
                 linewidth=2.2 if method == METHOD else 1.5, color=colour,
-                label=f"{method} ({len(curves.seeds)} seeds)")
+                label=f"{shown(method)} ({len(curves.seeds)} seeds)")
     ax.set_title(f"{task}: performance profile of final success")
     ax.set_xlabel("final success rate τ")
     ax.set_ylabel("fraction of seeds with final success ≥ τ")

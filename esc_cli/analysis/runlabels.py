@@ -62,6 +62,11 @@ def is_ours(label: str) -> bool:
     return any(f"{name}=" in label for name in OURS)
 
 
+def shown(label: str) -> str:
+    """The label as tables and plots show it: marked "(ours)" where it sets an option of ours."""
+    return f"{label} (ours)" if is_ours(label) else label
+
+
 def _text(value) -> str:
     return str(value).lower() if isinstance(value, bool) else f"{value:g}" if isinstance(
         value, float) else str(value)

@@ -34,7 +34,7 @@ from esc_cli.analysis.report import (
     steps_to_threshold,
 )
 from esc_cli.analysis.reportplots import colour_of
-from esc_cli.analysis.runlabels import BASELINE, CONFIDENCE, RANDOM, method_sort_key
+from esc_cli.analysis.runlabels import BASELINE, CONFIDENCE, RANDOM, method_sort_key, shown
 from esc_cli.analysis.verdicts import compare, pays_off
 from esc_cli.base.artifacts import EscError, open_artifact
 from esc_cli.runners.study import status
@@ -211,7 +211,7 @@ def study_markdown(result: dict) -> str:
                   "|---|---|---:|---:|---|---:|---|---:|---|---|---|---:|---|---|"]
         for arm, a in entry["arms"].items():
             lines.append(
-                f"| {arm} | {a['label']} | {a['seeds']} | {a['final_success']:.3f} "
+                f"| {arm} | {shown(a['label'])} | {a['seeds']} | {a['final_success']:.3f} "
                 f"| {_interval(a['ci_low'], a['ci_high'])} | {a['iqm']:.3f} "
                 f"| {_interval(a['iqm_ci_low'], a['iqm_ci_high'])} | {a['auc']:.3f} "
                 f"| {_interval(a['auc_ci_low'], a['auc_ci_high'])} "
@@ -261,7 +261,7 @@ def plot_study(path: Path, name: str, curves: dict[str, dict]) -> None:
     for ax, task in zip(axes[:, 0], tasks, strict=True):
         for arm, c in curves.get(task, {}).items():
             (line,) = ax.plot(c["step"], c["mean"], linewidth=1.6, color=colours[c["label"]],
-                              label=arm if arm == c["label"] else f"{arm} ({c['label']})")
+                              label=arm if arm == c["label"] else f"{arm} ({shown(c['label'])})")
             ax.fill_between(c["step"], c["ci_low"], c["ci_high"], color=line.get_color(),
                             alpha=0.18, linewidth=0)
         ax.set_title(task)
