@@ -11,7 +11,12 @@ sys.path.insert(0, str(Path(__file__).parent))
 from test_eval import make_run  # noqa: E402 (hand-built runs with a known curves.csv)
 
 from esc_cli.analysis.report import EvalConfig, load_runs, summarize_method  # noqa: E402
-from esc_cli.runners.studyreport import _against_controls, _controls_markdown  # noqa: E402
+from esc_cli.analysis.runlabels import shown  # noqa: E402
+from esc_cli.runners.studyreport import (  # noqa: E402
+    _against_controls,
+    _controls_markdown,
+    study_markdown,
+)
 
 FLAT = [0.1, 0.1, 0.1, 0.2]
 
@@ -63,9 +68,6 @@ def test_an_arm_ahead_of_its_controls_meets_the_goal_and_one_matched_does_not(tm
 
 def test_the_study_table_marks_an_arm_of_ours():
     """Issue 23: a variant is labelled as ours in every report, the study's table included."""
-    from esc_cli.analysis.runlabels import shown
-    from esc_cli.runners.studyreport import study_markdown
-
     numbers = {"seeds": 16, "final_success": 0.9, "ci_low": 0.8, "ci_high": 1.0, "iqm": 0.9,
                "iqm_ci_low": 0.8, "iqm_ci_high": 1.0, "auc": 0.7, "auc_ci_low": 0.6,
                "auc_ci_high": 0.8}
