@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
 from minigrid.wrappers import OneHotPartialObsWrapper
 from typer.testing import CliRunner
 
@@ -268,6 +269,19 @@ def test_onehot_equals_minigrids_wrapper_on_real_views():
             wrapped.step(int(rng.integers(0, 6)))
 
 
+def test_scaled_views_are_cell_values_over_their_channel_max():
+    env = make_minigrid_env(resolve_task("put-near"))
+    env.reset(seed=3)
+    raw = env.gen_obs()["image"]  # (7, 7, 3): object, colour, state
+    scaled = agents.encode_views(torch.from_numpy(raw), "scaled").view(7, 7, 3)
+    for channel, table in enumerate((OBJECT_TO_IDX, COLOR_TO_IDX, STATE_TO_IDX)):
+        top = max(table.values())
+        expected = torch.from_numpy(raw[..., channel].astype(np.float32)) / top
+        assert torch.allclose(scaled[..., channel], expected)
+    assert 0.0 <= scaled.min() and scaled.max() <= 1.0
+    assert agents.encode_views(torch.from_numpy(raw), "raw").shape == (147,)
+
+
 # -- several evaluation epsilons, and random -------------------------------------------------
 def test_two_epsilons_in_one_run_equal_two_runs(tmp_path):
     both, _ = ft.finetune(small("dqn", seeds=2, eval_epsilon=(0.0, 0.5)), out=tmp_path / "b",
@@ -315,6 +329,14 @@ BASE = ["finetune", "--task", "pickup-grey-box", "--method", "dqn", "--steps", "
     (["--hp", "double=maybe"], "double=maybe"),
     (["--hp", "max_grad_norm=-1"], "max_grad_norm=-1"),
     (["--protocol", "nope"], "--protocol nope"),
+    (["--hp", "hidden="], "hidden"),
+    (["--hp", "hidden=128,0"], "hidden sizes"),
+    (["--hp", "train_frequency=0"], "train_frequency=0"),
+    (["--hp", "target_network_frequency=0"], "target_network_frequency=0"),
+    (["--hp", "buffer_size=32", "--hp", "batch_size=64"], "buffer_size=32"),
+    (["--hp", "exploration_fraction=0"], "exploration_fraction=0"),
+    (["--hp", "exploration_fraction=1.5"], "exploration_fraction=1.5"),
+    (["--hp", "obs_encoding=bits"], "obs_encoding=bits"),
     (["--eval-epsilon", "1.5"], "--eval-epsilon 1.5"),
     (["--eval-epsilon", "0,x"], "--eval-epsilon 0,x"),
     (["--eval-epsilon", "0.05,0.05"], "each epsilon once"),

@@ -22,8 +22,11 @@ ABLATIONS = {name: getattr(EmbodiedHyper(), name) for name in ("v_input", "q_tar
 # sets one away from its default is labelled with it too, unless every run of the report sets
 # it alike (the report's shared protocol, written once in its summary instead of in every
 # label).
+# DQN's own hyperparameters (the baseline screen's) are labelled the same way.
 PROTOCOL_OPTIONS = {name: getattr(EmbodiedHyper(), name) for name in (
-    "n_step", "double", "loss", "max_grad_norm", "obs_encoding", "learning_starts")}
+    "n_step", "double", "loss", "max_grad_norm", "obs_encoding", "learning_starts",
+    "hidden", "learning_rate", "batch_size", "train_frequency", "buffer_size",
+    "target_network_frequency", "exploration_fraction")}
 # The variants of ours (issue 23), labelled like the ablations and marked "ours" in reports.
 VARIANTS = {name: getattr(EmbodiedHyper(), name) for name in VARIANT_FIELDS}
 OURS = (*ABLATIONS, *VARIANTS)
@@ -54,7 +57,12 @@ def label_options(config: dict) -> list[str]:
     hyper = config.get("hyper") or {}
     options = ABLATIONS | VARIANTS | PROTOCOL_OPTIONS
     return [f"{k}={_text(hyper[k])}" for k, default in options.items()
-            if k in hyper and hyper[k] != default]
+            if k in hyper and _value(hyper[k]) != default]
+
+
+def _value(value):
+    """A config value as the dataclass holds it (JSON gives lists for tuples)."""
+    return tuple(value) if isinstance(value, list) else value
 
 
 def is_ours(label: str) -> bool:
@@ -68,6 +76,8 @@ def shown(label: str) -> str:
 
 
 def _text(value) -> str:
+    if isinstance(value, list | tuple):
+        return ",".join(str(v) for v in value)
     return str(value).lower() if isinstance(value, bool) else f"{value:g}" if isinstance(
         value, float) else str(value)
 

@@ -114,10 +114,17 @@ def onehot_views(views: torch.Tensor) -> torch.Tensor:
     return out.scatter_(-1, bits.flatten(-2), 1.0)
 
 
+# each channel's largest index (object, colour, state): ``scaled`` divides by these
+CELL_MAX = torch.tensor([N_OBJECTS - 1, N_COLORS - 1, N_STATES - 1], dtype=torch.float32)
+
+
 def encode_views(views: torch.Tensor, encoding: str) -> torch.Tensor:
-    """Q's x from views (..., 7, 7, 3): the 147 raw cell values, or the one-hot bits."""
+    """Q's x from views (..., 7, 7, 3): the 147 raw cell values, those values divided by
+    their channel's maximum (scaled, each in [0, 1]), or the one-hot bits."""
     if encoding == "onehot":
         return onehot_views(views)
+    if encoding == "scaled":
+        return (views.float() / CELL_MAX).flatten(-3)
     return views.flatten(-3).float()
 
 

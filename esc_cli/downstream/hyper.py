@@ -13,7 +13,7 @@ from esc_cli.base.artifacts import EscError
 from esc_cli.base.configfields import added, recorded
 
 LOSSES = ("mse", "huber")
-OBS_ENCODINGS = ("raw", "onehot")
+OBS_ENCODINGS = ("raw", "scaled", "onehot")
 V_ROLES = ("bootstrap", "shaping", "none")
 V_TARGETS = ("bootstrap", "return")  # what V_proj regresses onto (return: v_role=shaping only)
 BONUS_OVER = ("prototype", "random", "view")  # prototype and random need --set
@@ -44,7 +44,8 @@ class DQNHyper:
     double: bool = added(False)  # Double DQN: a* from the online net, its value from the target
     loss: str = added("mse")  # mse, or huber (smooth L1 with delta 1, as SB3 and Dopamine)
     max_grad_norm: float = added(0.0)  # per seed; 0 = no clipping
-    obs_encoding: str = added("raw")  # raw: the 147 cell values; onehot: MiniGrid's one-hot
+    obs_encoding: str = added("raw")  # raw: the 147 cell values; scaled: each / its max;
+    # onehot: MiniGrid's one-hot
     # a variant of ours, for every method: a count bonus kappa_t / sqrt(1 + N(key)) added to
     # the training reward (evaluation never sees it); 0 = off
     bonus: float = added(0.0)  # kappa
@@ -109,8 +110,8 @@ def make_hyper(method: str, overrides: dict | None = None):
             if isinstance(default, bool):
                 parsed = parse_bool(value)
             elif isinstance(default, tuple):
-                parsed = tuple(int(v) for v in str(value).split(",")) if isinstance(
-                    value, str) else tuple(value)
+                parsed = tuple(int(v) for v in str(value).split(",") if v.strip()) if (
+                    isinstance(value, str)) else tuple(value)
             else:
                 parsed = type(default)(value)
         except ValueError:
@@ -142,6 +143,11 @@ def _check_hyper(h: DQNHyper) -> None:
     for name in ("buffer_size", "batch_size", "train_frequency", "target_network_frequency"):
         if getattr(h, name) < 1:
             raise EscError(f"--hp {name}={getattr(h, name)}: must be at least 1")
+    if h.buffer_size < h.batch_size:
+        raise EscError(f"--hp buffer_size={h.buffer_size}: must hold at least one batch "
+                       f"(batch_size={h.batch_size})")
+    if not h.hidden or (isinstance(h, EmbodiedHyper) and not h.v_hidden):
+        raise EscError("--hp hidden: give at least one layer width, e.g. hidden=128,128")
     if h.learning_starts < 0 or not 0 <= h.gamma <= 1 or h.learning_rate <= 0:
         raise EscError("--hp: learning_starts >= 0, 0 <= gamma <= 1 and learning_rate > 0")
     if not 0 < h.exploration_fraction <= 1:
