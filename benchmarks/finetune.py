@@ -43,7 +43,7 @@ from torch import nn
 
 from esc_cli.downstream import finetune as ft
 from esc_cli.downstream.agents import Agent
-from esc_cli.downstream.tasks import resolve_task
+from esc_cli.envs import resolve_task
 from esc_cli.pretrain.networks import torch_threads
 
 

@@ -22,7 +22,7 @@ from safetensors.torch import load_file
 
 from esc_cli.base.artifacts import open_artifact
 from esc_cli.downstream import finetune as ft
-from esc_cli.downstream.tasks import TaskEnv, resolve_task
+from esc_cli.envs import TaskEnv, resolve_task
 from esc_cli.pretrain.domains import VIEW
 from esc_cli.pretrain.networks import torch_threads
 

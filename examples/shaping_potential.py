@@ -39,7 +39,7 @@ import torch
 from safetensors.torch import load_file
 
 from esc_cli.downstream.evaluation import env_seed
-from esc_cli.downstream.tasks import TaskEnv
+from esc_cli.envs import TaskEnv
 from esc_cli.pretrain.networks import torch_threads
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from esc_cli.downstream.evaluation import env_seed
-from esc_cli.downstream.tasks import TaskEnv, resolve_task
+from esc_cli.envs import TaskEnv, resolve_task
 from esc_cli.pretrain.networks import torch_threads
 
 ACTIONS = ("left", "right", "forward", "pickup", "drop", "toggle")

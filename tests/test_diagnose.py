@@ -16,7 +16,7 @@ from esc_cli.analysis import offline
 from esc_cli.base.artifacts import ArtifactWriter, open_artifact
 from esc_cli.cli import app
 from esc_cli.downstream.tables import ViewTable, sf_projector
-from esc_cli.downstream.tasks import resolve_task
+from esc_cli.envs import resolve_task
 from esc_cli.pretrain.embodied_set import SET_FILE
 from esc_cli.pretrain.networks import torch_threads
 from esc_cli.pretrain.projection import Projection

@@ -17,7 +17,7 @@ from esc_cli.cli import app
 from esc_cli.downstream import agents, tables
 from esc_cli.downstream import finetune as ft
 from esc_cli.downstream.qnets import BatchedLinear, BatchedMLP, per_seed_mse
-from esc_cli.downstream.tasks import resolve_task
+from esc_cli.envs import resolve_task
 from esc_cli.pretrain.networks import torch_threads
 
 FAST = {"learning_starts": 50, "target_network_frequency": 100, "batch_size": 8,
@@ -243,7 +243,7 @@ def test_dqn_vae_feeds_the_frozen_vae_mean(tiny_set):
 
 def test_er_buffer_holds_the_whole_pretraining_dataset(tiny_set, tiny_dataset, monkeypatch):
     from esc_cli.base.data import open_dataset
-    from esc_cli.downstream.tasks import status_from_view
+    from esc_cli.envs import status_from_view
 
     monkeypatch.setattr(tables.PretrainData, "READ_ROWS", 512)  # read in 5 blocks: ids must agree
     r = runner(small("er", 2), tiny_set.path)

@@ -72,8 +72,8 @@ ON_THEIR_OWN = ("esc_cli.base.artifacts", "esc_cli.pretrain.collect", "esc_cli.p
                 "esc_cli.interop.minari_import", "esc_cli.cli")
 
 
-LAYER_PACKAGES = ("esc_cli.base", "esc_cli.pretrain", "esc_cli.downstream", "esc_cli.analysis",
-                  "esc_cli.runners", "esc_cli.interop")
+LAYER_PACKAGES = ("esc_cli.base", "esc_cli.pretrain", "esc_cli.envs", "esc_cli.downstream",
+                  "esc_cli.analysis", "esc_cli.runners", "esc_cli.interop")
 
 # One interpreter imports the third-party packages once (torch alone costs ~2 s), then forks
 # a child per check, which imports its esc modules into a process where no esc_cli module
@@ -131,8 +131,8 @@ def test_each_stage_imports_on_its_own(name, imported_on_their_own):
 
 # The layers of docs/architecture.md, lowest first; interop sits beside downstream (it may
 # import base and pre-training).
-RANKS = {"base": 0, "pre-training": 1, "downstream": 2, "interop": 2, "analysis": 3,
-         "runners": 4, "CLI": 5}
+RANKS = {"base": 0, "pre-training": 1, "envs": 2, "downstream": 3, "interop": 3, "analysis": 4,
+         "runners": 5, "CLI": 6}
 ARCHITECTURE = PACKAGE.parent / "docs" / "architecture.md"
 
 

@@ -22,7 +22,7 @@ from esc_cli.downstream import agents, tables
 from esc_cli.downstream import finetune as ft
 from esc_cli.downstream.hyper import hyper_config, make_hyper
 from esc_cli.downstream.protocol import DEFAULT_PROTOCOL
-from esc_cli.downstream.tasks import make_minigrid_env, resolve_task
+from esc_cli.envs import make_minigrid_env, resolve_task
 from esc_cli.pretrain.networks import torch_threads
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -8,14 +8,8 @@ from minigrid.core.world_object import Ball, Box, Key
 from minigrid.minigrid_env import MiniGridEnv
 
 from esc_cli.base.artifacts import EscError
-from esc_cli.downstream.tasks import (
-    BUILTIN_TASKS,
-    PutNearEnv,
-    TaskEnv,
-    resolve_task,
-    status_from_view,
-    status_text,
-)
+from esc_cli.envs import BUILTIN_TASKS, TaskEnv, resolve_task, status_from_view, status_text
+from esc_cli.envs.put_near import PutNearEnv
 
 LEFT, RIGHT, FORWARD, PICKUP, DROP, TOGGLE = range(6)
 
@@ -46,7 +40,7 @@ def test_registered_ids_get_an_exact_fast_view(env_id):
 
 def scripted_put_near() -> PutNearEnv:
     """A 6x6 put-near with known positions: agent (1,2) facing east, key (2,2), ball (4,3)."""
-    env = PutNearEnv(size=6, boxes=1)
+    env = PutNearEnv(room_size=6, boxes=1)
     env.reset(seed=0)
     for i in range(1, 5):
         for j in range(1, 5):

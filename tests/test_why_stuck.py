@@ -12,7 +12,7 @@ sys.path.insert(0, str(ROOT / "examples"))
 
 import why_stuck  # noqa: E402
 
-from esc_cli.downstream.tasks import TaskEnv, resolve_task  # noqa: E402
+from esc_cli.envs import TaskEnv, resolve_task  # noqa: E402
 
 
 def test_toggling_the_grey_box_destroys_it():

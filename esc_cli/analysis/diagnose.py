@@ -50,7 +50,7 @@ from esc_cli.analysis.offline import (
 from esc_cli.base.artifacts import Artifact, ArtifactWriter, EscError, input_paths, open_artifact
 from esc_cli.base.console import progress
 from esc_cli.downstream.tables import ViewTable, sf_projector
-from esc_cli.downstream.tasks import TaskSpec, resolve_task
+from esc_cli.envs import TaskSpec, resolve_task
 from esc_cli.pretrain.domains import N_ACTIONS
 from esc_cli.pretrain.networks import torch_threads
 

@@ -17,7 +17,7 @@ import torch
 from esc_cli.downstream import tables
 from esc_cli.downstream.agents import dqn_target, embodied_q_target, embodied_v_target, shaping_term
 from esc_cli.downstream.tables import ViewTable
-from esc_cli.downstream.tasks import TaskEnv, TaskSpec
+from esc_cli.envs import TaskEnv, TaskSpec
 from esc_cli.pretrain.domains import N_ACTIONS
 
 # shaping from the set (a variant of ours), offline: tabular Q-iteration from zero for a few

@@ -17,7 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from esc_cli.downstream.tasks import TaskEnv, TaskSpec
+from esc_cli.envs import TaskEnv, TaskSpec
 from esc_cli.pretrain.domains import N_ACTIONS, VIEW
 
 

@@ -66,7 +66,7 @@ from esc_cli.downstream.runconfig import (  # noqa: F401 - re-exported
 )
 from esc_cli.downstream.runlog import RunLog
 from esc_cli.downstream.runner import Runner, curve_rows, seed_rng  # noqa: F401
-from esc_cli.downstream.tasks import TaskSpec, resolve_task
+from esc_cli.envs import TaskSpec, resolve_task
 from esc_cli.pretrain.networks import torch_threads
 from esc_cli.pretrain.vae import save_checkpoint
 

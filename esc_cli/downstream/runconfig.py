@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 from esc_cli.base.artifacts import EscError
 from esc_cli.downstream.hyper import DQNHyper, hyper_config
 from esc_cli.downstream.qnets import PRECISIONS
-from esc_cli.downstream.tasks import TaskSpec
 from esc_cli.downstream.text import TEXT_DIM
+from esc_cli.envs import TaskSpec
 
 METHODS = ("dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text")  # the paper's five
 RANDOM = "random"  # the uniform policy: the floor every report shows

@@ -15,8 +15,8 @@ from esc_cli.downstream.hyper import DQNHyper, epsilon, needs_counts_set
 from esc_cli.downstream.pretrained import Pretrained
 from esc_cli.downstream.runconfig import FinetuneConfig
 from esc_cli.downstream.tables import PretrainData, Replay, ViewTable, sf_projector
-from esc_cli.downstream.tasks import TaskEnv, TaskSpec
 from esc_cli.downstream.text import TextTable
+from esc_cli.envs import TaskEnv, TaskSpec
 from esc_cli.pretrain.domains import N_ACTIONS, VIEW
 
 

@@ -13,8 +13,8 @@ import numpy as np
 import torch
 
 from esc_cli.base.artifacts import Artifact
-from esc_cli.downstream.tasks import status_from_view
 from esc_cli.downstream.text import TextTable
+from esc_cli.envs import status_from_view
 from esc_cli.pretrain.domains import N_ACTIONS, VIEW
 
 FEATURE_BLOCK = 8  # views per frozen-network call: fixed, so values never depend on batching

@@ -34,7 +34,7 @@ from esc_cli.analysis.reportmd import summary_markdown
 from esc_cli.base.artifacts import Artifact, EscError
 from esc_cli.base.console import console
 from esc_cli.base.raysession import check_backend, import_ray
-from esc_cli.downstream.tasks import BUILTIN_TASKS, resolve_task
+from esc_cli.envs import BUILTIN_TASKS, resolve_task
 from esc_cli.pretrain.collect import CollectConfig, collect
 from esc_cli.pretrain.embodied_set import BuildSetConfig, build_set
 from esc_cli.pretrain.sf import SFConfig, train_sf

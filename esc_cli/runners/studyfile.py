@@ -72,7 +72,7 @@ from esc_cli.base.artifacts import Artifact, EscError, artifact_id, open_artifac
 from esc_cli.downstream.finetune import NEEDS_SET, RANDOM, FinetuneConfig, run_config
 from esc_cli.downstream.hyper import make_hyper, needs_counts_set
 from esc_cli.downstream.protocol import DEFAULT_PROTOCOL, expand
-from esc_cli.downstream.tasks import resolve_task
+from esc_cli.envs import resolve_task
 
 WORK_ROOT = Path("artifacts") / "studies"  # full runs (with weights), while they run
 RUN_OPTIONS = {"seeds": int, "steps": int, "eval_every": int, "eval_episodes": int,
