@@ -2,7 +2,7 @@
 
     esc eval --runs artifacts/online/dqn --out /tmp/ev-fp32
     esc eval --runs artifacts/online/dqn-bf16 --out /tmp/ev-bf16
-    cp /tmp/ev-fp32/curves.csv docs/precision/fp32-curves.csv   # and bf16 likewise
+    cp /tmp/ev-fp32/curves.csv results/precision/fp32-curves.csv   # and bf16 likewise
     python examples/plot_precision.py
 """
 
@@ -34,8 +34,8 @@ def plot(curves_dir: str, out: str) -> None:
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--curves", default="docs/precision",
+    parser.add_argument("--curves", default="results/precision",
                         help="the folder holding fp32-curves.csv and bf16-curves.csv")
-    parser.add_argument("--out", default="docs/precision/curves.png")
+    parser.add_argument("--out", default="results/precision/curves.png")
     args = parser.parse_args()
     plot(args.curves, args.out)

@@ -3,7 +3,8 @@ to a study report: each one-change row against the `paper` row, task by task, an
 candidate protocol. Reads only dqn's rows; `paper` is the study's `dqn` label.
 
     esc study report studies/protocol-screen.toml --eval-epsilon 0.05 --min-seeds 8
-    python examples/protocol_choice.py docs/protocol/study.json --runs docs/protocol/runs
+    python examples/protocol_choice.py results/protocol-screen/study.json \
+        --runs results/protocol-screen/runs
 
 An option is helpful on a task if its row is ahead of `paper` on final success or on AUC,
 harmful if behind on either; the candidate takes every option helpful on at least one task

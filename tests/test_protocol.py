@@ -113,7 +113,7 @@ def test_default_update_is_todays_on_a_fixed_batch(tmp_path):
 def test_new_options_at_default_keep_every_kept_runs_id():
     """The options are left out of the config at their defaults, so a run made before them
     (a kept run of the paper verdict) resolves to the same config, hence the same id."""
-    for path in sorted((ROOT / "docs/verdict/runs").glob("*/*/manifest.json")):
+    for path in sorted((ROOT / "results/paper-verdict/runs").glob("*/*/manifest.json")):
         manifest = json.loads(path.read_text())
         c = manifest["config"]
         hyper = make_hyper(c["method"], dict(c.get("hyper", {})))  # random has none

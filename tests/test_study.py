@@ -104,7 +104,7 @@ def test_paper_verdict_is_complete_for_goal_and_pickup_and_put_near_is_missing()
         if run["state"] == "complete":  # the committed kept run, with the id the file gives
             manifest = json.loads((ROOT / run["path"] / "manifest.json").read_text())
             assert manifest["id"] == run["id"]
-            assert run["path"] == f"docs/verdict/runs/{run['task']}/{run['arm']}"
+            assert run["path"] == f"results/paper-verdict/runs/{run['task']}/{run['arm']}"
     assert by_task == {"goal": {"complete"}, "pickup-grey-box": {"complete"},
                        "put-near": {"missing"}}
     # put-near's runs were never kept, but the file gives them the ids the committed
@@ -112,7 +112,8 @@ def test_paper_verdict_is_complete_for_goal_and_pickup_and_put_near_is_missing()
     ids = {r["id"] for r in runs if r["task"] == "put-near"}
     made_from = set()
     for report in ("put-near", "put-near-ablations"):
-        manifest = json.loads((ROOT / "docs/verdict" / report / "manifest.json").read_text())
+        manifest = json.loads((ROOT / "results/paper-verdict" / report
+                               / "manifest.json").read_text())
         made_from |= {ref["id"] for ref in manifest["inputs"].values()}
     assert ids == made_from
 
@@ -135,7 +136,8 @@ def test_paper_verdict_report_reproduces_the_committed_numbers(tmp_path):
     study = json.loads((out / "study.json").read_text())
     for task in ("goal", "pickup-grey-box"):
         fresh = json.loads((out / task / "summary.json").read_text())
-        committed = json.loads((ROOT / "docs/verdict" / task / "summary.json").read_text())
+        committed = json.loads((ROOT / "results/paper-verdict" / task
+                                / "summary.json").read_text())
         assert list(fresh["methods"]) == list(committed["methods"])
         for method, numbers in committed["methods"].items():
             for key in NUMBERS:

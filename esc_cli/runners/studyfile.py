@@ -2,7 +2,7 @@
 
     name = "paper-verdict"
     set = "../pretrained/paper/set"   # relative to the file
-    dir = "../docs/verdict"           # kept runs and reports (default: <name>/ beside the file)
+    dir = "../results/paper-verdict"  # kept runs and reports (default: <name>/ beside the file)
     seeds = 16
     steps = 150000
     eval_every = 10000
