@@ -3,7 +3,7 @@
     python benchmarks/finetune.py [--steps 5000] [--seeds 16] [--task MiniGrid-Empty-8x8-v0]
 
 Times, in one process and one torch thread each (``--threads`` for more), denormals flushed
-to zero as ``esc finetune`` trains (:func:`esc_cli.pretrain.networks.torch_threads`):
+to zero as ``esc finetune`` trains (:func:`esc_cli.base.device.torch_threads`):
 - ``plain``: the reference, a DQN loop as CleanRL writes it (nn.Sequential MLP 147->128->128
   ->6, batch 32, numpy replay, MiniGrid's own env and view), one seed;
 - ``esc 1`` and ``esc N``: esc finetune's loop (dqn-no-text with the same network, batch and
@@ -41,10 +41,15 @@ import numpy as np
 import torch
 from torch import nn
 
+from esc_cli.base.device import torch_threads
 from esc_cli.downstream import finetune as ft
-from esc_cli.downstream.agents import Agent
+from esc_cli.downstream.pretrained import open_pretrained
+from esc_cli.downstream.runner import Runner
 from esc_cli.envs import resolve_task
-from esc_cli.pretrain.networks import torch_threads
+from esc_cli.methods.dqn import DQN as Agent
+from esc_cli.methods.dqn import DQNHyper
+from esc_cli.methods.dqn_embodied import EmbodiedHyper
+from esc_cli.methods.registry import make_hyper
 
 
 def plain_dqn(task: str, steps: int, train_frequency: int, seed: int = 0) -> float:
@@ -107,8 +112,8 @@ def esc_run(task: str, method: str, seeds: int, steps: int, hyper: dict,
     config = ft.FinetuneConfig(task=task, method=method, seeds=seeds, steps=steps,
                                eval_every=steps, eval_episodes=1, hyper=hyper,
                                precision=precision)
-    runner = ft.Runner(config, resolve_task(task), ft.make_hyper(method, hyper),
-                       ft.open_pretrained(method, set_path))
+    runner = Runner(config, resolve_task(task), make_hyper(method, hyper),
+                       open_pretrained(method, set_path))
     _, metrics = ft.train(runner)
     seconds = metrics["seconds"] - metrics["eval_seconds"]
     return seconds, metrics["env_steps_per_s"]
@@ -172,8 +177,8 @@ def update_ms(method: str, seeds: int, precision: str, set_path: str | None,
     """Milliseconds of one Agent.update on a fixed replay batch (best of 3 blocks)."""
     config = ft.FinetuneConfig(task=task, method=method, seeds=seeds, steps=2000,
                                eval_every=2000, eval_episodes=1, precision=precision)
-    runner = ft.Runner(config, resolve_task(task), ft.make_hyper(method),
-                       ft.open_pretrained(method, set_path))
+    runner = Runner(config, resolve_task(task), make_hyper(method),
+                       open_pretrained(method, set_path))
     for t in range(1000):  # fill the replay with real transitions
         runner.env_step(runner.act(t))
         runner.step = t + 1
@@ -211,9 +216,9 @@ def run_cases(args: argparse.Namespace) -> None:
     small = {"hidden": (128, 128), "batch_size": 32, "learning_starts": 1000}
     cases = [(args.task, "dqn-no-text", {**small, "train_frequency": f}, f) for f in (1, 4)]
     if args.put_near:
-        cases.append(("put-near", "dqn", {}, ft.DQNHyper().train_frequency))
+        cases.append(("put-near", "dqn", {}, DQNHyper().train_frequency))
     if args.set:
-        cases.append(("put-near", "dqn-embodied", {}, ft.EmbodiedHyper().train_frequency))
+        cases.append(("put-near", "dqn-embodied", {}, EmbodiedHyper().train_frequency))
     for task, method, hyper, every in cases:
         row = {"task": task, "method": method, "train_every": every, "steps": args.steps,
                "threads": args.threads}

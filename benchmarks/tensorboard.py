@@ -22,8 +22,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from esc_cli.base.device import torch_threads
 from esc_cli.downstream import finetune as ft
-from esc_cli.pretrain.networks import torch_threads
+from esc_cli.downstream.runlog import RunLog
 
 
 class Timed:
@@ -31,7 +32,7 @@ class Timed:
 
     def __init__(self):
         self.seconds = 0.0
-        self.plain = (ft.RunLog.on_step, ft.RunLog.on_eval)
+        self.plain = (RunLog.on_step, RunLog.on_eval)
 
     def __enter__(self):
         on_step, on_eval = self.plain
@@ -45,11 +46,11 @@ class Timed:
                     self.seconds += time.perf_counter() - t0
             return wrapper
 
-        ft.RunLog.on_step, ft.RunLog.on_eval = timed(on_step), timed(on_eval)
+        RunLog.on_step, RunLog.on_eval = timed(on_step), timed(on_eval)
         return self
 
     def __exit__(self, *exc):
-        ft.RunLog.on_step, ft.RunLog.on_eval = self.plain
+        RunLog.on_step, RunLog.on_eval = self.plain
 
 
 def one_run(args, tensorboard: bool, out: Path) -> dict:

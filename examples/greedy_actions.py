@@ -21,16 +21,21 @@ import torch
 from safetensors.torch import load_file
 
 from esc_cli.base.artifacts import open_artifact
+from esc_cli.base.device import torch_threads
+from esc_cli.base.seeding import EXAMPLE_RESET
 from esc_cli.downstream import finetune as ft
+from esc_cli.downstream.evaluation import env_seed
+from esc_cli.downstream.pretrained import open_pretrained
+from esc_cli.downstream.runner import Runner
 from esc_cli.envs import TaskEnv, resolve_task
+from esc_cli.methods.registry import make_hyper
 from esc_cli.pretrain.domains import VIEW
-from esc_cli.pretrain.networks import torch_threads
 
 ACTIONS = ("left", "right", "forward", "pickup", "drop", "toggle")
 STUCK_TAIL = 20  # an episode is stuck when it times out after this many same no-op steps
 
 
-def load_runner(run_path: Path, set_path: Path | None) -> ft.Runner:
+def load_runner(run_path: Path, set_path: Path | None) -> Runner:
     """A Runner built from the run's config, its Q networks holding the run's weights."""
     run = open_artifact(run_path, kind="run")
     if run.manifest.get("runtime", {}).get("weights") is False:
@@ -44,8 +49,8 @@ def load_runner(run_path: Path, set_path: Path | None) -> ft.Runner:
                                boxes=params.get("boxes"),
                                max_episode_steps=params.get("max_steps"), hyper=c["hyper"])
     spec = resolve_task(config.task, config.room_size, config.boxes, config.max_episode_steps)
-    runner = ft.Runner(config, spec, ft.make_hyper(config.method, config.hyper),
-                       ft.open_pretrained(config.method, set_path))
+    runner = Runner(config, spec, make_hyper(config.method, config.hyper),
+                       open_pretrained(config.method, set_path))
     weights = load_file(str(run.path / "model.safetensors"))
     runner.agent.q.load_state_dict({k[2:]: v for k, v in weights.items() if k.startswith("q.")})
     runner.agent.q.weights_changed()
@@ -53,7 +58,7 @@ def load_runner(run_path: Path, set_path: Path | None) -> ft.Runner:
 
 
 @torch.no_grad()
-def play(runner: ft.Runner, episodes: int) -> dict:
+def play(runner: Runner, episodes: int) -> dict:
     """Greedy episodes of every seed at once; action counts, success and stuck episodes."""
     n = len(runner.seeds)
     counts = Counter()
@@ -61,7 +66,7 @@ def play(runner: ft.Runner, episodes: int) -> dict:
     stuck = np.zeros((n, episodes))
     for j in range(episodes):
         envs = [TaskEnv(runner.spec) for _ in range(n)]
-        first = [env.reset(seed=ft.env_seed(s, 9, j)) for env, s in zip(envs, runner.seeds,
+        first = [env.reset(seed=env_seed(s, EXAMPLE_RESET, j)) for env, s in zip(envs, runner.seeds,
                                                                         strict=True)]
         obs = np.stack([view for view, _ in first])  # (N, 7, 7, 3)
         texts = [text for _, text in first]

@@ -31,9 +31,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from esc_cli.base.device import torch_threads
+from esc_cli.base.seeding import EXAMPLE_RESET
 from esc_cli.downstream.evaluation import env_seed
 from esc_cli.envs import TaskEnv, resolve_task
-from esc_cli.pretrain.networks import torch_threads
 
 ACTIONS = ("left", "right", "forward", "pickup", "drop", "toggle")
 STUCK_TAIL = 20
@@ -54,7 +55,7 @@ def play(spec, episodes: int, policy, seed: int = 9) -> dict:
     rows = []
     for j in range(episodes):
         task = TaskEnv(spec)
-        view, text = task.reset(seed=env_seed(seed, 9, j))
+        view, text = task.reset(seed=env_seed(seed, EXAMPLE_RESET, j))
         env = task.env
         history, events = [], Counter()
         gap, carried, stuck_action = None, None, None
@@ -118,10 +119,13 @@ def summarise(rows: list[dict]) -> dict:
 def checkpoint_runner(path: Path, task: str, seeds: int, seed: int):
     """A dqn Runner (default hyperparameters) holding a checkpoint's Q and tables."""
     from esc_cli.downstream import finetune as ft
+    from esc_cli.downstream.pretrained import Pretrained
+    from esc_cli.downstream.runner import Runner
+    from esc_cli.methods.registry import make_hyper
 
     config = ft.FinetuneConfig(task=task, method="dqn", seeds=seeds, eval_episodes=1,
                                seed=seed)
-    runner = ft.Runner(config, resolve_task(task), ft.make_hyper("dqn", {}), ft.Pretrained())
+    runner = Runner(config, resolve_task(task), make_hyper("dqn", {}), Pretrained())
     saved = torch.load(path, weights_only=False)
     runner.agent.load_state(saved["agent"])
     runner.views.load_state(saved["views"])

@@ -81,9 +81,9 @@ def rewrite_manifest(path, edit) -> None:
 def finetune_interrupt(monkeypatch):
     """``.at(step)``: from then on a finetune run raises KeyboardInterrupt (as Ctrl-C would)
     when it reaches ``step``; ``.off()`` lets runs go on again."""
-    from esc_cli.downstream import finetune as ft
+    from esc_cli.downstream.runner import Runner
 
-    plain_step = ft.Runner.env_step
+    plain_step = Runner.env_step
 
     class Interrupt:
         def at(self, step: int) -> None:
@@ -92,9 +92,9 @@ def finetune_interrupt(monkeypatch):
                     raise KeyboardInterrupt
                 plain_step(runner, actions)
 
-            monkeypatch.setattr(ft.Runner, "env_step", interrupted)
+            monkeypatch.setattr(Runner, "env_step", interrupted)
 
         def off(self) -> None:
-            monkeypatch.setattr(ft.Runner, "env_step", plain_step)
+            monkeypatch.setattr(Runner, "env_step", plain_step)
 
     return Interrupt()

@@ -13,12 +13,16 @@ import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
+from esc_cli.base.device import torch_threads
 from esc_cli.cli import app
-from esc_cli.downstream import agents, tables
 from esc_cli.downstream import finetune as ft
-from esc_cli.downstream.qnets import BatchedLinear, BatchedMLP, per_seed_mse
+from esc_cli.downstream.pretrained import open_pretrained
+from esc_cli.downstream.runner import Runner
 from esc_cli.envs import resolve_task
-from esc_cli.pretrain.networks import torch_threads
+from esc_cli.methods import dqn, dqn_embodied
+from esc_cli.methods.registry import make_hyper
+from esc_cli.rl import tables
+from esc_cli.rl.qnets import BatchedLinear, BatchedMLP, per_seed_mse
 
 FAST = {"learning_starts": 50, "target_network_frequency": 100, "batch_size": 8,
         "hidden": (16, 16)}
@@ -39,10 +43,10 @@ def small(method: str, seeds: int, seed: int = 0, steps: int = 400, **kw) -> ft.
                              hyper=hyper, **kw)
 
 
-def runner(config: ft.FinetuneConfig, set_path=None) -> ft.Runner:
+def runner(config: ft.FinetuneConfig, set_path=None) -> Runner:
     spec = resolve_task(config.task, config.room_size, config.boxes, config.max_episode_steps)
-    return ft.Runner(config, spec, ft.make_hyper(config.method, config.hyper),
-                     ft.open_pretrained(config.method, set_path))
+    return Runner(config, spec, make_hyper(config.method, config.hyper),
+                     open_pretrained(config.method, set_path))
 
 
 # -- the update targets on hand-built batches -----------------------------------------------
@@ -50,7 +54,7 @@ def test_dqn_target_by_hand():
     reward = torch.tensor([[1.0, 0.0]])  # (N=1, B=2)
     terminated = torch.tensor([[0.0, 1.0]])
     q_next = torch.tensor([[[0.0, 2.0, 1.0, 0.0, 0.0, 0.0], [5.0, 0, 0, 0, 0, 0]]])
-    y = agents.dqn_target(reward, terminated, q_next, gamma=0.5)
+    y = dqn.dqn_target(reward, terminated, q_next, gamma=0.5)
     assert y.tolist() == [[1.0 + 0.5 * 2.0, 0.0]]  # terminal: no bootstrap
 
 
@@ -69,13 +73,13 @@ def test_embodied_targets_by_hand():
     def v_target(e):  # V_proj(e) = e_0 + 10 e_1, (N, B, d) -> (N, B, 1)
         return (e[..., :1] + 10 * e[..., 1:])
 
-    y_q = agents.embodied_q_target(reward, terminated, q_next, next_protos,
+    y_q = dqn_embodied.embodied_q_target(reward, terminated, q_next, next_protos,
                                    lambda index: v_target(prototypes[index]).squeeze(-1),
                                    gamma=0.5)
     # (0,0): Pi = prototype 2 -> V = 22; (0,1): terminal; (1,0): action 1 -> prototype 1 ->
     # V = 30; (1,1): action 5 -> prototype 1 -> 30
     torch.testing.assert_close(y_q, torch.tensor([[0.1 + 0.5 * 22, 10.0], [15.0, 15.0]]))
-    y_v = agents.embodied_v_target(reward, terminated, q_next, gamma=0.5)
+    y_v = dqn_embodied.embodied_v_target(reward, terminated, q_next, gamma=0.5)
     torch.testing.assert_close(y_v, torch.tensor([[0.1 + 0.5 * 7, 10.0], [0.0, 1.0]]))
 
 
@@ -90,7 +94,7 @@ def test_update_moves_q_toward_its_target_and_v_toward_its_own(tiny_set):
     assert set(losses) == {"q_loss", "v_loss"}
     with torch.no_grad():  # the targets came from the (unchanged) target networks
         q_next = agent.q_target(batch["next_input"])
-        y_v = agents.embodied_v_target(batch["reward"], batch["terminated"], q_next, 0.99)
+        y_v = dqn_embodied.embodied_v_target(batch["reward"], batch["terminated"], q_next, 0.99)
         e = agent.prototypes[batch["protos"]]
         old = per_seed_mse(before_v(e).squeeze(-1), y_v)
         new = per_seed_mse(agent.v(e).squeeze(-1), y_v)
@@ -115,14 +119,15 @@ def test_q_target_mix_0_is_exactly_dqns_target_and_1_is_algorithm2(tiny_set):
     reward, terminated = batch["reward"], batch["terminated"]
     with torch.no_grad():
         q_next = agent.q_target(batch["next_input"])
-        mixed = {beta: agents.embodied_q_target(reward, terminated, q_next, batch["next_protos"],
-                                                 agent.v_target_of_proto, 0.99, beta)
+        mixed = {beta: dqn_embodied.embodied_q_target(
+                     reward, terminated, q_next, batch["next_protos"], agent.v_target_of_proto,
+                     0.99, beta)
                  for beta in (0.0, 0.5, 1.0)}
-        plain = agents.embodied_q_target(reward, terminated, q_next, batch["next_protos"],
+        plain = dqn_embodied.embodied_q_target(reward, terminated, q_next, batch["next_protos"],
                                          agent.v_target_of_proto, 0.99)
         v_star = agent.v_target_of_proto(batch["next_protos"].gather(
             -1, q_next.argmax(-1, keepdim=True)).squeeze(-1))
-    assert torch.equal(mixed[0.0], agents.dqn_target(reward, terminated, q_next, 0.99))
+    assert torch.equal(mixed[0.0], dqn.dqn_target(reward, terminated, q_next, 0.99))
     assert torch.equal(mixed[1.0], plain)  # the default is Algorithm 2, untouched
     by_hand = reward + 0.99 * (1 - terminated) * (0.5 * v_star + 0.5 * q_next.max(-1).values)
     torch.testing.assert_close(mixed[0.5], by_hand)
@@ -395,10 +400,10 @@ def test_resume_continues_an_interrupted_run_exactly(tmp_path, tiny_set, method,
 # -- the evaluation policy (--eval-epsilon) --------------------------------------------------
 def test_eval_epsilon_is_in_the_config_only_when_set():
     spec = resolve_task("goal")
-    greedy = ft.run_config(small("dqn", 1, task="goal"), spec, ft.make_hyper("dqn"))
+    greedy = ft.run_config(small("dqn", 1, task="goal"), spec, make_hyper("dqn"))
     assert "eval_epsilon" not in greedy  # greedy runs keep the ids they had before the option
     noisy = ft.run_config(small("dqn", 1, task="goal", eval_epsilon=0.05), spec,
-                          ft.make_hyper("dqn"))
+                          make_hyper("dqn"))
     assert noisy["eval_epsilon"] == 0.05
 
 

@@ -72,7 +72,8 @@ ON_THEIR_OWN = ("esc_cli.base.artifacts", "esc_cli.pretrain.collect", "esc_cli.p
                 "esc_cli.interop.minari_import", "esc_cli.cli")
 
 
-LAYER_PACKAGES = ("esc_cli.base", "esc_cli.pretrain", "esc_cli.envs", "esc_cli.downstream",
+LAYER_PACKAGES = ("esc_cli.base", "esc_cli.pretrain", "esc_cli.envs", "esc_cli.rl",
+                  "esc_cli.methods", "esc_cli.downstream",
                   "esc_cli.analysis", "esc_cli.runners", "esc_cli.interop")
 
 # One interpreter imports the third-party packages once (torch alone costs ~2 s), then forks
@@ -131,8 +132,8 @@ def test_each_stage_imports_on_its_own(name, imported_on_their_own):
 
 # The layers of docs/architecture.md, lowest first; interop sits beside downstream (it may
 # import base and pre-training).
-RANKS = {"base": 0, "pre-training": 1, "envs": 2, "downstream": 3, "interop": 3, "analysis": 4,
-         "runners": 5, "CLI": 6}
+RANKS = {"base": 0, "pre-training": 1, "envs": 2, "rl": 3, "methods": 4, "downstream": 5,
+         "interop": 5, "analysis": 6, "runners": 7, "CLI": 8}
 ARCHITECTURE = PACKAGE.parent / "docs" / "architecture.md"
 
 

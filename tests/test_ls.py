@@ -11,10 +11,10 @@ import pytest
 from typer.testing import CliRunner
 
 from esc_cli.base.artifacts import COMMAND_ENV
+from esc_cli.base.device import torch_threads
 from esc_cli.cli import app
 from esc_cli.downstream import finetune as ft
-from esc_cli.downstream.finetune import METHODS
-from esc_cli.pretrain.networks import torch_threads
+from esc_cli.methods.registry import PAPER_METHODS as METHODS
 
 pytestmark = pytest.mark.xdist_group("smoke_pipeline")  # built once, on one worker
 

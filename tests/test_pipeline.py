@@ -11,8 +11,8 @@ from typer.testing import CliRunner
 
 from esc_cli.base.artifacts import open_artifact
 from esc_cli.cli import app
-from esc_cli.downstream.finetune import METHODS
 from esc_cli.downstream.protocol import DEFAULT_PROTOCOL, get_protocol
+from esc_cli.methods.registry import PAPER_METHODS as METHODS
 from esc_cli.runners import pipeline
 from esc_cli.runners.studyfile import load_study
 

@@ -17,13 +17,18 @@ from minigrid.wrappers import OneHotPartialObsWrapper
 from typer.testing import CliRunner
 
 from esc_cli.base.artifacts import artifact_id
+from esc_cli.base.device import torch_threads
 from esc_cli.cli import app
-from esc_cli.downstream import agents, tables
 from esc_cli.downstream import finetune as ft
-from esc_cli.downstream.hyper import hyper_config, make_hyper
+from esc_cli.downstream.pretrained import Pretrained
 from esc_cli.downstream.protocol import DEFAULT_PROTOCOL
+from esc_cli.downstream.runner import Runner
 from esc_cli.envs import make_minigrid_env, resolve_task
-from esc_cli.pretrain.networks import torch_threads
+from esc_cli.methods import dqn, dqn_embodied
+from esc_cli.methods.core import hyper_config
+from esc_cli.methods.registry import make_hyper
+from esc_cli.rl import encodings, qnets
+from esc_cli.rl.replay import Replay
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = {"learning_starts": 50, "target_network_frequency": 100, "batch_size": 8,
@@ -64,7 +69,7 @@ def test_default_targets_are_todays_bit_for_bit():
     before the options existed, written out here, to the last bit."""
     f, gamma = fixed_batch(), 0.99
     today_dqn = f["reward"] + gamma * (1.0 - f["terminated"]) * f["q_next"].max(dim=-1).values
-    assert torch.equal(agents.dqn_target(f["reward"], f["terminated"], f["q_next"], gamma),
+    assert torch.equal(dqn.dqn_target(f["reward"], f["terminated"], f["q_next"], gamma),
                        today_dqn)
     best = f["q_next"].argmax(dim=-1, keepdim=True)
     v_next = f["v_table"][f["next_protos"].gather(-1, best).squeeze(-1)]
@@ -72,10 +77,10 @@ def test_default_targets_are_todays_bit_for_bit():
         bootstrap = v_next if mix == 1.0 else (
             mix * v_next + (1.0 - mix) * f["q_next"].max(dim=-1).values)
         today = f["reward"] + gamma * (1.0 - f["terminated"]) * bootstrap
-        got = agents.embodied_q_target(f["reward"], f["terminated"], f["q_next"],
+        got = dqn_embodied.embodied_q_target(f["reward"], f["terminated"], f["q_next"],
                                        f["next_protos"], f["v_table"].__getitem__, gamma, mix)
         assert torch.equal(got, today)
-    assert torch.equal(agents.embodied_v_target(f["reward"], f["terminated"], f["q_next"],
+    assert torch.equal(dqn_embodied.embodied_v_target(f["reward"], f["terminated"], f["q_next"],
                                                 gamma), today_dqn)
 
 
@@ -84,7 +89,7 @@ def test_default_update_is_todays_on_a_fixed_batch(tmp_path):
     pre-option update did (MSE, no clipping, target-net argmax)."""
     config = small("dqn", seeds=2)
     spec = resolve_task(config.task)
-    runner = ft.Runner(config, spec, make_hyper("dqn", config.hyper), ft.Pretrained())
+    runner = Runner(config, spec, make_hyper("dqn", config.hyper), Pretrained())
     for t in range(60):
         runner.env_step(runner.act(t))
     torch.manual_seed(0)
@@ -135,7 +140,7 @@ def test_new_options_at_default_keep_every_kept_runs_id():
 # -- n-step returns --------------------------------------------------------------------------
 def hand_replay(rewards, ended, terminated, capacity=None):
     """One seed's buffer from hand-built steps; next_obs of step t is 100 + t."""
-    replay = tables.Replay(1, capacity or len(rewards))
+    replay = Replay(1, capacity or len(rewards))
     for t, (r, e, term) in enumerate(zip(rewards, ended, terminated, strict=True)):
         replay.add(obs=[t], next_obs=[100 + t], action=[t % 6], reward=[r],
                    terminated=[term], text=[0], next_text=[t], ended=[e])
@@ -189,9 +194,9 @@ def test_embodied_targets_share_the_n_step_sum():
     from x_{t+k}."""
     f = fixed_batch()
     discount = torch.full(f["reward"].shape, 0.9 ** 3)
-    y_q = agents.embodied_q_target(f["reward"], f["terminated"], f["q_next"], f["next_protos"],
-                                   f["v_table"].__getitem__, discount)
-    y_v = agents.embodied_v_target(f["reward"], f["terminated"], f["q_next"], discount)
+    y_q = dqn_embodied.embodied_q_target(f["reward"], f["terminated"], f["q_next"],
+                                         f["next_protos"], f["v_table"].__getitem__, discount)
+    y_v = dqn_embodied.embodied_v_target(f["reward"], f["terminated"], f["q_next"], discount)
     best = f["q_next"].argmax(-1, keepdim=True)
     v_next = f["v_table"][f["next_protos"].gather(-1, best).squeeze(-1)]
     alive = 1.0 - f["terminated"]
@@ -205,15 +210,15 @@ def test_double_dqn_takes_the_online_argmax():
     q_target_next = torch.tensor([[[0.0, 5.0, 1.0, 0, 0, 0], [2.0, 0, 0, 0, 0, 3.0]]])
     q_online_next = torch.tensor([[[0.0, 1.0, 9.0, 0, 0, 0], [7.0, 0, 0, 0, 0, 1.0]]])
     best = q_online_next.argmax(-1, keepdim=True)  # actions 2 and 0
-    y = agents.dqn_target(reward, terminated, q_target_next, 1.0, best)
+    y = dqn.dqn_target(reward, terminated, q_target_next, 1.0, best)
     assert y.tolist() == [[1.0, 2.0]]  # the target net's values at the online argmax
-    assert agents.dqn_target(reward, terminated, q_target_next, 1.0).tolist() == [[5.0, 3.0]]
+    assert dqn.dqn_target(reward, terminated, q_target_next, 1.0).tolist() == [[5.0, 3.0]]
 
 
 def test_double_agent_uses_its_online_net():
     config = small("dqn", seeds=1, hyper={"double": True})
     spec = resolve_task(config.task)
-    runner = ft.Runner(config, spec, make_hyper("dqn", config.hyper), ft.Pretrained())
+    runner = Runner(config, spec, make_hyper("dqn", config.hyper), Pretrained())
     for t in range(60):
         runner.env_step(runner.act(t))
     batch = runner.sample()
@@ -228,13 +233,13 @@ def test_double_agent_uses_its_online_net():
 def test_per_seed_clipping_touches_each_seed_alone():
     weight = torch.nn.Parameter(torch.zeros(2, 3, 1))
     weight.grad = torch.tensor([[[3.0], [4.0], [0.0]], [[0.3], [0.4], [0.0]]])  # norms 5, 0.5
-    agents.clip_grad_norm_per_seed([weight], 1.0)
+    qnets.clip_grad_norm_per_seed([weight], 1.0)
     assert weight.grad[0].flatten().tolist() == pytest.approx([0.6, 0.8, 0.0], abs=1e-6)
     assert weight.grad[1].flatten().tolist() == pytest.approx([0.3, 0.4, 0.0])  # untouched
 
 
 def test_huber_loss_per_seed():
-    from esc_cli.downstream.qnets import per_seed_loss
+    from esc_cli.rl.qnets import per_seed_loss
 
     pred, target = torch.tensor([[0.0, 0.0], [0.0, 0.0]]), torch.tensor([[0.5, 3.0], [1.0, 0]])
     # seed 0: (0.125 + 2.5) / 2, seed 1: (0.5 + 0) / 2
@@ -263,7 +268,7 @@ def test_onehot_equals_minigrids_wrapper_on_real_views():
         obs, _ = wrapped.reset(seed=3)
         for _ in range(40):
             raw = env.gen_obs()["image"]
-            ours = agents.onehot_views(torch.from_numpy(raw))
+            ours = encodings.onehot_views(torch.from_numpy(raw))
             theirs = wrapped.observation(env.gen_obs())["image"]
             assert torch.equal(ours, torch.from_numpy(theirs.astype(np.float32)).flatten())
             wrapped.step(int(rng.integers(0, 6)))
@@ -273,13 +278,13 @@ def test_scaled_views_are_cell_values_over_their_channel_max():
     env = make_minigrid_env(resolve_task("put-near"))
     env.reset(seed=3)
     raw = env.gen_obs()["image"]  # (7, 7, 3): object, colour, state
-    scaled = agents.encode_views(torch.from_numpy(raw), "scaled").view(7, 7, 3)
+    scaled = encodings.encode_views(torch.from_numpy(raw), "scaled").view(7, 7, 3)
     for channel, table in enumerate((OBJECT_TO_IDX, COLOR_TO_IDX, STATE_TO_IDX)):
         top = max(table.values())
         expected = torch.from_numpy(raw[..., channel].astype(np.float32)) / top
         assert torch.allclose(scaled[..., channel], expected)
     assert 0.0 <= scaled.min() and scaled.max() <= 1.0
-    assert agents.encode_views(torch.from_numpy(raw), "raw").shape == (147,)
+    assert encodings.encode_views(torch.from_numpy(raw), "raw").shape == (147,)
 
 
 # -- several evaluation epsilons, and random -------------------------------------------------

@@ -22,7 +22,8 @@ from typer.testing import CliRunner
 from esc_cli.base.artifacts import PARTIAL_MARK, open_artifact, partial_dir
 from esc_cli.base.verify import verify_one
 from esc_cli.cli import app
-from esc_cli.downstream.finetune import KNOWN_METHODS, FinetuneConfig, prepare_run
+from esc_cli.downstream.finetune import FinetuneConfig, prepare_run
+from esc_cli.methods.registry import METHODS as KNOWN_METHODS
 from esc_cli.runners.studyfile import input_ids, load_study
 
 ROOT = Path(__file__).resolve().parents[1]

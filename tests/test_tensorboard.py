@@ -11,13 +11,15 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from tensorboard.backend.event_processing.plugin_event_multiplexer import EventMultiplexer
 from typer.testing import CliRunner
 
+from esc_cli.base.device import torch_threads
 from esc_cli.base.tblog import TB_DIR
 from esc_cli.cli import app
 from esc_cli.downstream import finetune as ft
-from esc_cli.downstream.finetune import METHODS
-from esc_cli.pretrain.networks import torch_threads
+from esc_cli.methods.registry import PAPER_METHODS as METHODS
+from esc_cli.methods.registry import make_hyper
 from esc_cli.pretrain.sf import SFConfig, train_sf
 from esc_cli.pretrain.vae import VAEConfig, train_vae
+from esc_cli.rl.schedules import epsilon
 
 pytestmark = pytest.mark.xdist_group("smoke_pipeline")  # built once, on one worker
 
@@ -109,8 +111,8 @@ def test_finetune_logs_success_per_seed_return_epsilon_and_rate(tmp_path):
             for s in (200, 400, 600)]
     assert logged["eval/success_rate_mean"] == [(s, pytest.approx(m)) for s, m in mean]
     assert [s for s, _ in logged["eval/mean_return"]] == [200, 400, 600]
-    hyper = ft.make_hyper("dqn-no-text", run_config().hyper)
-    assert logged["train/epsilon"] == [(s, pytest.approx(ft.epsilon(hyper, 600, s - 1)))
+    hyper = make_hyper("dqn-no-text", run_config().hyper)
+    assert logged["train/epsilon"] == [(s, pytest.approx(epsilon(hyper, 600, s - 1)))
                                        for s in (250, 500, 600)]
     assert all(v > 0 for _, v in logged["train/env_steps_per_s"])
     assert [s for s, _ in logged["loss/q_loss"]] == [250, 500, 600]

@@ -6,8 +6,8 @@ import os
 
 import numpy as np
 
-from esc_cli.downstream import text
-from esc_cli.downstream.text import TEXT_DIM, TextTable, embed
+from esc_cli.rl import text
+from esc_cli.rl.text import TEXT_DIM, TextTable, embed
 
 MISSION = "put the green key near the yellow ball"
 

@@ -10,13 +10,17 @@ import torch
 from test_protocol import fixed_batch  # noqa: E402 (one hand-built batch for both)
 from typer.testing import CliRunner
 
+from esc_cli.base.device import torch_threads
 from esc_cli.cli import app
-from esc_cli.downstream import agents
 from esc_cli.downstream import finetune as ft
-from esc_cli.downstream.bonus import CountBonus
-from esc_cli.downstream.hyper import annealed, make_hyper
-from esc_cli.downstream.qnets import per_seed_loss
-from esc_cli.pretrain.networks import torch_threads
+from esc_cli.downstream.pretrained import Pretrained, open_pretrained
+from esc_cli.downstream.runner import Runner
+from esc_cli.envs import resolve_task
+from esc_cli.methods import dqn, dqn_embodied
+from esc_cli.methods.registry import make_hyper
+from esc_cli.rl.bonus import CountBonus
+from esc_cli.rl.qnets import per_seed_loss
+from esc_cli.rl.schedules import annealed
 
 FAST = {"learning_starts": 50, "target_network_frequency": 100, "batch_size": 8,
         "hidden": (16, 16)}
@@ -54,22 +58,22 @@ def test_beta_schedule_reaches_dqns_target_bit_for_bit_at_T():
     assert annealed(0.5, T, 0) == 0.5 and annealed(0.5, T, 500) == 0.25
     assert annealed(0.5, T, T) == 0.0 and annealed(0.5, T, 5 * T) == 0.0
     assert annealed(0.5, 0, 10 ** 6) == 0.5  # T = 0: constant, as before
-    dqn = agents.dqn_target(f["reward"], f["terminated"], f["q_next"], 0.99)
+    plain = dqn.dqn_target(f["reward"], f["terminated"], f["q_next"], 0.99)
     for t in (T, T + 1, 10 * T):
-        got = agents.embodied_q_target(f["reward"], f["terminated"], f["q_next"],
+        got = dqn_embodied.embodied_q_target(f["reward"], f["terminated"], f["q_next"],
                                        f["next_protos"], f["v"].__getitem__, 0.99,
                                        annealed(0.5, T, t))
-        assert torch.equal(got, dqn)
-    before = agents.embodied_q_target(f["reward"], f["terminated"], f["q_next"],
+        assert torch.equal(got, plain)
+    before = dqn_embodied.embodied_q_target(f["reward"], f["terminated"], f["q_next"],
                                       f["next_protos"], f["v"].__getitem__, 0.99,
                                       annealed(0.5, T, T - 100))
-    assert not torch.equal(before, dqn)
+    assert not torch.equal(before, plain)
 
 
 def test_v_role_none_is_discount_shrinkage():
     """The control: V_proj's term is 0, so Q bootstraps (1 - beta) max Q alone."""
     f = batch()
-    got = agents.embodied_q_target(f["reward"], f["terminated"], f["q_next"],
+    got = dqn_embodied.embodied_q_target(f["reward"], f["terminated"], f["q_next"],
                                    f["next_protos"], lambda k: torch.zeros(k.shape), 0.99, 0.4)
     expect = f["reward"] + 0.99 * (1 - f["terminated"]) * 0.6 * f["q_next"].max(-1).values
     assert torch.allclose(got, expect)
@@ -83,7 +87,7 @@ def test_shaping_terms_telescope_over_a_terminated_episode():
     phi = torch.randn(steps + 1, generator=gen)  # Phi(x_0) ... Phi(x_T)
     terminated = torch.zeros(steps)
     terminated[-1] = 1.0  # the last transition terminates: Phi(x_T) counts as 0
-    F = agents.shaping_term(terminated, phi[:-1], phi[1:], gamma)  # (T,)
+    F = dqn_embodied.shaping_term(terminated, phi[:-1], phi[1:], gamma)  # (T,)
     discounted = (gamma ** torch.arange(steps, dtype=torch.float32) * F).sum()
     assert discounted.item() == pytest.approx(-phi[0].item(), abs=1e-5)
 
@@ -94,7 +98,7 @@ def test_shaping_telescopes_with_n_step_discounts():
     phi = torch.tensor([0.3, -1.0, 2.0, 0.5])  # x_0, x_3, x_5, x_6 (terminal)
     discount = torch.tensor([gamma ** 3, gamma ** 2, gamma])
     terminated = torch.tensor([0.0, 0.0, 1.0])
-    F = agents.shaping_term(terminated, phi[:-1], phi[1:], discount)
+    F = dqn_embodied.shaping_term(terminated, phi[:-1], phi[1:], discount)
     starts = torch.tensor([1.0, gamma ** 3, gamma ** 5])  # gamma^t at each start
     assert (starts * F).sum().item() == pytest.approx(-0.3, abs=1e-6)
 
@@ -103,8 +107,9 @@ def test_shaped_targets_by_hand():
     f = batch()
     gen = torch.Generator().manual_seed(3)
     phi, phi_next = torch.randn(2, 6, generator=gen), torch.randn(2, 6, generator=gen)
-    y_q = agents.shaped_q_target(f["reward"], f["terminated"], f["q_next"], phi, phi_next, 0.9)
-    y_v = agents.shaped_v_target(f["reward"], f["terminated"], f["q_next"], phi_next, 0.9)
+    y_q = dqn_embodied.shaped_q_target(f["reward"], f["terminated"], f["q_next"], phi, phi_next,
+                                       0.9)
+    y_v = dqn_embodied.shaped_v_target(f["reward"], f["terminated"], f["q_next"], phi_next, 0.9)
     alive, qmax = 1 - f["terminated"], f["q_next"].max(-1).values
     assert torch.allclose(y_q, f["reward"] + 0.9 * alive * qmax + 0.9 * alive * phi_next - phi,
                           atol=1e-6)
@@ -120,7 +125,7 @@ def test_shaping_run_trains(tiny_set, tmp_path):
 
 # -- shaping with a potential learned from returns (v_target=return) -----------------------
 def test_replay_writes_each_rows_return_to_go_when_its_episode_ends():
-    from esc_cli.downstream.tables import Replay
+    from esc_cli.rl.replay import Replay
 
     replay = Replay(2, 4, returns=True)
     zeros = np.zeros(2)
@@ -155,9 +160,9 @@ def test_masked_loss_is_each_seeds_mean_over_its_known_rows():
 
 def test_return_potential_learns_the_observed_return(tiny_set, tmp_path):
     config = small("dqn-embodied", 2, hyper={"v_role": "shaping", "v_target": "return"})
-    spec = ft.resolve_task(config.task)
-    runner = ft.Runner(config, spec, make_hyper(config.method, config.hyper),
-                       ft.open_pretrained(config.method, tiny_set.path))
+    spec = resolve_task(config.task)
+    runner = Runner(config, spec, make_hyper(config.method, config.hyper),
+                       open_pretrained(config.method, tiny_set.path))
     for t in range(120):
         runner.env_step(runner.act(t))
     batch = runner.sample()
@@ -218,11 +223,11 @@ def test_evaluation_never_sees_the_bonus(tmp_path):
     returns = [float(r["mean_return"]) for r in rows_of(run.path / "curves.csv")]
     assert max(returns) <= 1.0
     config = small("dqn", 2, hyper={"bonus": 100.0, "bonus_over": "view"})
-    spec = ft.resolve_task(config.task)
-    with_bonus = ft.Runner(config, spec, make_hyper("dqn", config.hyper), ft.Pretrained())
+    spec = resolve_task(config.task)
+    with_bonus = Runner(config, spec, make_hyper("dqn", config.hyper), Pretrained())
     plain_config = small("dqn", 2)
-    plain = ft.Runner(plain_config, spec, make_hyper("dqn", plain_config.hyper),
-                      ft.Pretrained())
+    plain = Runner(plain_config, spec, make_hyper("dqn", plain_config.hyper),
+                      Pretrained())
     plain.agent.q.load_state_dict(with_bonus.agent.q.state_dict())
     for round_ in range(2):
         a, b = with_bonus.evaluate(round_, 0.0), plain.evaluate(round_, 0.0)
@@ -231,8 +236,8 @@ def test_evaluation_never_sees_the_bonus(tmp_path):
 
 def test_training_reward_holds_the_bonus(tmp_path):
     config = small("dqn", 1, hyper={"bonus": 2.0, "bonus_over": "view"})
-    runner = ft.Runner(config, ft.resolve_task(config.task), make_hyper("dqn", config.hyper),
-                       ft.Pretrained())
+    runner = Runner(config, resolve_task(config.task), make_hyper("dqn", config.hyper),
+                       Pretrained())
     for t in range(30):
         runner.env_step(runner.act(t))
         runner.step = t + 1

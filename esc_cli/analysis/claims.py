@@ -22,8 +22,9 @@ whatever the missing ones show); it then lists the missing methods (``missing``)
 from __future__ import annotations
 
 from esc_cli.analysis import stats
+from esc_cli.methods.registry import PAPER_METHODS
 
-FIVE = ("dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text")
+FIVE = PAPER_METHODS  # the paper's five
 # claim -> (the method it is about, the direction it claims, the methods it is compared with;
 # None: every other of the five present)
 CLAIMS = {

@@ -15,14 +15,14 @@ kept as one fixed replay (``replay_episodes`` episodes):
   replay explained by grouping transitions by prototype / by pair (between-group variance
   over total, one-way ANOVA's eta squared);
 - **offline Algorithm 2**: Q a table over states, V_proj a table over groups, iterated with
-  exactly Algorithm 2's two targets (:mod:`esc_cli.downstream.agents`, both from the previous
+  exactly Algorithm 2's two targets (:mod:`esc_cli.methods.dqn_embodied`, both from the previous
   iteration's tables) on the replay, then greedy success on ``episodes`` fresh episodes;
   beside three controls on the same replay and episodes: tabular Q-learning alone, V_proj
   over random groups (as many as prototypes hit), and V_proj over one group per pair.
 
 A *state* is the view with its text; on the built-in tasks the text is read from the view,
 so states are views. Pi uses the view alone, as in finetune, computed by the same
-:class:`~esc_cli.downstream.tables.ViewTable` feature in the same blocks, so Pi here is
+:class:`~esc_cli.rl.tables.ViewTable` feature in the same blocks, so Pi here is
 finetune's Pi.
 """
 
@@ -38,21 +38,22 @@ import torch
 
 from esc_cli.analysis.offline import (
     SHAPING_SWEEPS,
-    Replay,
+    FixedReplay,
     Tabular,
     collect_replay,
-    episode_seed,
     explained_share,
     greedy_success,
     shaping_offline,
     split_offline,
 )
-from esc_cli.base.artifacts import Artifact, ArtifactWriter, EscError, input_paths, open_artifact
+from esc_cli.base.artifacts import Artifact, EscError, input_paths, open_artifact
 from esc_cli.base.console import progress
-from esc_cli.downstream.tables import ViewTable, sf_projector
+from esc_cli.base.device import torch_threads
+from esc_cli.base.seeding import OFFLINE, OFFLINE_INIT, OFFLINE_SPLIT, stream_seed
+from esc_cli.base.writer import ArtifactWriter
 from esc_cli.envs import TaskSpec, resolve_task
 from esc_cli.pretrain.domains import N_ACTIONS
-from esc_cli.pretrain.networks import torch_threads
+from esc_cli.rl.tables import ViewTable, sf_projector
 
 RESULT_FILE = "diagnosis.json"
 REPORT_FILE = "diagnosis.md"
@@ -118,7 +119,7 @@ def pretrain_distance(set_art: Artifact, sf_net, projection, samples: int) -> fl
     return float(sq_dist.sqrt().median())
 
 
-def coverage(replay: Replay, prototypes: torch.Tensor) -> dict:
+def coverage(replay: FixedReplay, prototypes: torch.Tensor) -> dict:
     """Coverage of the set by the replay's distinct pairs."""
     pair = np.unique(replay.pair())  # distinct (state, action) pairs taken
     state, action = pair // N_ACTIONS, pair % N_ACTIONS
@@ -295,7 +296,7 @@ def _diagnose(config: DiagnoseConfig, spec: TaskSpec, set_art: Artifact, sf_art:
         taken_proto = proto_groups.reshape(-1)[tab.pair]
         metrics["value_r2_prototype"] = explained_share(values, taken_proto)
         metrics["value_r2_pair"] = explained_share(values, tab.pair)
-        gen = torch.Generator().manual_seed(int(episode_seed(config.seed, 5, 0)))
+        gen = torch.Generator().manual_seed(stream_seed(config.seed, OFFLINE, OFFLINE_INIT, 0))
         n_random = metrics["prototypes_hit"]
         groupings = {
             "embodied": (proto_groups, len(prototypes)),
@@ -317,7 +318,8 @@ def _diagnose(config: DiagnoseConfig, spec: TaskSpec, set_art: Artifact, sf_art:
             bar.advance(evaluate)
         metrics |= shaping_offline(spec, tab, replay, reference, solved["embodied"],
                                    proto_groups, config)
-        split_gen = torch.Generator().manual_seed(int(episode_seed(config.seed, 6, 0)))
+        split_seed = stream_seed(config.seed, OFFLINE, OFFLINE_SPLIT, 0)
+        split_gen = torch.Generator().manual_seed(split_seed)
         metrics |= split_offline(spec, tab, replay, reference, values, solved["embodied"],
                                  proto_groups, len(prototypes), split_gen, config)
     seconds["evaluate"] = time.perf_counter() - t0 - sum(seconds.values())

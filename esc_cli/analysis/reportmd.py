@@ -4,8 +4,10 @@ the pipeline and ``esc study`` can print a report they did not compute)."""
 from __future__ import annotations
 
 from esc_cli.analysis.claims import claims_markdown
-from esc_cli.analysis.runlabels import BASELINE, CONFIDENCE, METHOD, RANDOM, shown
+from esc_cli.analysis.runlabels import CONFIDENCE, shown
 from esc_cli.analysis.verdicts import comparisons
+from esc_cli.methods.registry import BASELINE, RANDOM
+from esc_cli.methods.registry import PAPER_METHOD as METHOD
 
 
 def _interval(low: float, high: float) -> str:

@@ -1,6 +1,6 @@
 """A report's figures: ``curves.png`` (mean success against steps, bootstrap bands) and
 ``profiles.png`` (performance profiles of final success over seeds); ``methods`` maps each
-label to its :class:`esc_cli.analysis.report.MethodCurves`."""
+label to its :class:`esc_cli.analysis.runcurves.MethodCurves`."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from esc_cli.analysis import stats
-from esc_cli.analysis.runlabels import CONFIDENCE, METHOD, METHOD_ORDER, shown
+from esc_cli.analysis.runlabels import CONFIDENCE, METHOD_ORDER, shown
+from esc_cli.methods.registry import PAPER_METHOD as METHOD
 
 # after tab10's spare four: colours that no tab10 colour resembles
 FAR_FROM_TAB10 = ("#1b9e77", "#7570b3", "#000000", "#66a61e", "#e6ab02", "#a6cee3",

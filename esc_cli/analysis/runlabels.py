@@ -8,12 +8,10 @@ from __future__ import annotations
 
 from esc_cli.analysis import stats
 from esc_cli.base.artifacts import Artifact
-from esc_cli.downstream.hyper import VARIANT_FIELDS, EmbodiedHyper
+from esc_cli.methods.dqn_embodied import EmbodiedHyper
+from esc_cli.methods.registry import METHODS, RANDOM, VARIANT_FIELDS
 
-METHOD = "dqn-embodied"  # the method the sentences compare against each baseline
-METHOD_ORDER = ["dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text", "random"]  # table order
-RANDOM = "random"  # the uniform policy: each method is judged against it (vs_random)
-BASELINE = "dqn"  # a task is "on the floor" when this method is not ahead of random
+METHOD_ORDER = list(METHODS)  # table order: the registry's
 CONFIDENCE = stats.CONFIDENCE  # two-sided bootstrap intervals
 # Hyperparameters of our ablations, with their defaults (Algorithm 2): a run that sets one
 # away from its default is labelled apart from the method itself.

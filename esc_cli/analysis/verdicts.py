@@ -3,7 +3,8 @@ baseline, against the uniform policy, and whether a task is "on the floor"."""
 
 from __future__ import annotations
 
-from esc_cli.analysis.runlabels import BASELINE, METHOD, RANDOM
+from esc_cli.methods.registry import BASELINE, RANDOM
+from esc_cli.methods.registry import PAPER_METHOD as METHOD
 
 
 def compare(method: dict, baseline: dict, improvement: dict, min_seeds: int,

@@ -6,23 +6,23 @@ VAE frozen) and ``dqn-no-text`` (DQN on x alone).
 
 N seeds train in one process, CleanRL-style, as one loop over a vector of N envs: one
 forward picks every seed's action, one batched update trains every seed's networks
-(:mod:`esc_cli.downstream.qnets`), replay buffers are (N, capacity) tensors. Each seed keeps its own
+(:mod:`esc_cli.rl.qnets`), replay buffers are (N, capacity) tensors. Each seed keeps its own
 weights, buffer, exploration and env seeds, so its curve is the same alone or among others.
 
 Views are stored once in a shared :class:`ViewTable` (distinct 7x7x3 views -> row id) and
 buffers hold row ids. Frozen per-view features (phi_VAE(x), and the 6 nearest prototypes
 Pi(x, a) of dqn-embodied) are computed once per distinct view, in fixed blocks of 8 views,
 so a value never depends on which other views were new at the same step; likewise each
-distinct text is embedded once (:class:`esc_cli.downstream.text.TextTable`).
+distinct text is embedded once (:class:`esc_cli.rl.text.TextTable`).
 
 After each evaluation the whole run state is checkpointed (:meth:`Runner.checkpoint`), so
 ``resume`` continues an interrupted run exactly.
 
 Its pieces: :mod:`esc_cli.downstream.runconfig` (the config and what a run records),
 :mod:`esc_cli.downstream.pretrained` (the inputs from ``--set``),
-:mod:`esc_cli.downstream.runner` (the side-by-side state), :mod:`esc_cli.downstream.agents`
-(targets and networks), :mod:`esc_cli.downstream.evaluation` (scoring, and ``random``);
-here the loop (:func:`train`) and the stage around it.
+:mod:`esc_cli.downstream.runner` (the side-by-side state), :mod:`esc_cli.methods` (each
+method's networks, batch, targets and update), :mod:`esc_cli.downstream.evaluation`
+(scoring, and ``random``); here the loop (:func:`train`) and the stage around it.
 """
 
 from __future__ import annotations
@@ -37,38 +37,25 @@ import numpy as np
 import torch
 from safetensors.torch import save_file
 
-from esc_cli.base.artifacts import Artifact, ArtifactWriter, EscError
+from esc_cli.base.artifacts import Artifact, EscError
 from esc_cli.base.console import console, progress
+from esc_cli.base.device import torch_threads
+from esc_cli.base.stage import save_checkpoint
 from esc_cli.base.tblog import ScalarLog
-from esc_cli.downstream.evaluation import env_seed, eval_steps, random_curve_rows  # noqa: F401
-from esc_cli.downstream.hyper import (  # noqa: F401 - re-exported: ft.make_hyper, ft.DQNHyper, ...
-    HYPER,
-    V_INPUTS,
-    DQNHyper,
-    DQNNoTextHyper,
-    DQNVAEHyper,
-    EmbodiedHyper,
-    ERHyper,
-    epsilon,
-    linear_schedule,
-    make_hyper,
-)
-from esc_cli.downstream.pretrained import NEEDS_SET, Pretrained, open_pretrained  # noqa: F401
-from esc_cli.downstream.runconfig import (  # noqa: F401 - re-exported
+from esc_cli.base.writer import ArtifactWriter
+from esc_cli.downstream.evaluation import eval_steps, random_curve_rows
+from esc_cli.downstream.pretrained import Pretrained, open_pretrained
+from esc_cli.downstream.runconfig import (
     CURVE_COLUMNS,
-    KNOWN_METHODS,
-    METHODS,
-    RANDOM,
     FinetuneConfig,
     curves_file,
     run_config,
     run_epsilons,
 )
 from esc_cli.downstream.runlog import RunLog
-from esc_cli.downstream.runner import Runner, curve_rows, seed_rng  # noqa: F401
+from esc_cli.downstream.runner import Runner, curve_rows
 from esc_cli.envs import TaskSpec, resolve_task
-from esc_cli.pretrain.networks import torch_threads
-from esc_cli.pretrain.vae import save_checkpoint
+from esc_cli.methods.registry import get_method, make_hyper
 
 CHECKPOINT = "checkpoint.pt"
 PROGRESS = "progress.json"  # beside the checkpoint: {"step": N, "steps": total}
@@ -119,9 +106,7 @@ def train(runner: Runner, on_eval=None, on_step=None, on_checkpoint=None
         "steps_resumed_from": resumed_from,
         "distinct_views": len(runner.views),
         "distinct_texts": len(runner.texts) if runner.texts is not None else 0,
-        **({"pretrain_samples": len(runner.pretrain),
-            "pretrain_distinct_views": len(runner.pretrain.views)}
-           if runner.pretrain is not None else {}),
+        **runner.agent.metrics(),
         **{f"final_{k}": round(v, 6) for k, v in runner.losses.items()},
     }
     return runner.rows, metrics
@@ -167,7 +152,7 @@ def finetune(config: FinetuneConfig, set_path: Path | None = None, out: Path | N
                                                    "tensorboard": tensorboard})
     if (existing := writer.existing()) is not None:
         return existing, True
-    if config.method == RANDOM:
+    if not get_method(config.method).learns:
         return _run_random(config, spec, writer, quiet), False
     with torch_threads(threads):
         return _run(config, spec, hyper, pretrained, writer, quiet, resume, on_progress,
@@ -201,13 +186,14 @@ def _run_random(config: FinetuneConfig, spec: TaskSpec, writer: ArtifactWriter,
 
 
 def prepare_run(config: FinetuneConfig, set_path: Path | None, out: Path | None, force: bool,
-                runtime: dict) -> tuple[TaskSpec, DQNHyper, Pretrained, ArtifactWriter]:
+                runtime: dict) -> tuple[TaskSpec, object, Pretrained, ArtifactWriter]:
     """Check the config, open the pre-trained inputs, and make the run's writer (its id)."""
     config.validate()
     spec = resolve_task(config.task, config.room_size, config.boxes, config.max_episode_steps)
     hyper = make_hyper(config.method, config.hyper)
-    if config.method == RANDOM and set_path is not None:
-        console.print(f"[yellow]note:[/yellow] --method random has no network: it ignores "
+    method = get_method(config.method)
+    if not method.learns and set_path is not None:
+        console.print(f"[yellow]note:[/yellow] --method {method.name} has no network: it ignores "
                       f"--set {set_path}", highlight=False, soft_wrap=True)
         set_path = None
     pretrained = open_pretrained(config.method, set_path, hyper)
@@ -262,7 +248,7 @@ def read_progress(partial: Path) -> int | None:
         return None
 
 
-def _run(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper, pretrained: Pretrained,
+def _run(config: FinetuneConfig, spec: TaskSpec, hyper, pretrained: Pretrained,
          writer: ArtifactWriter, quiet: bool, resume: bool, on_progress=None,
          tensorboard: bool = True) -> tuple[Artifact, bool]:
     runner = Runner(config, spec, hyper, pretrained)

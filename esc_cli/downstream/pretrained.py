@@ -11,9 +11,8 @@ import torch
 
 from esc_cli.base.artifacts import Artifact, EscError, input_paths, open_artifact
 from esc_cli.base.console import console
-from esc_cli.downstream.hyper import needs_counts_set
-
-NEEDS_SET = ("dqn-embodied", "er", "dqn-vae")
+from esc_cli.methods.registry import get_method
+from esc_cli.rl.bonus import needs_counts_set
 
 
 @dataclass
@@ -27,47 +26,43 @@ class Pretrained:
     dataset: Artifact | None = None
 
 
-def open_pretrained(method: str, set_path: Path | None, hyper=None) -> Pretrained:
-    """Check and open what ``method`` (with ``hyper``) needs; EscError (nothing written) on
-    any problem. A count bonus over prototypes (or as many random groups) needs the set's
-    sf and prototypes whatever the method."""
+def open_pretrained(name: str, set_path: Path | None, hyper=None) -> Pretrained:
+    """Check and open what method ``name`` (with ``hyper``) needs (its ``needs``); EscError
+    (nothing written) on any problem. A count bonus over prototypes (or as many random
+    groups) needs the set's sf and prototypes whatever the method."""
+    method = get_method(name)
     counts = needs_counts_set(hyper)
-    if method not in NEEDS_SET and not counts:
+    needs = set(method.needs) | ({"set", "sf"} if counts else set())
+    if not needs:
         return Pretrained()
-    if set_path is None and method not in NEEDS_SET:
+    if set_path is None and not method.needs:
         raise EscError(f"--hp bonus_over={hyper.bonus_over} needs --set: the set whose "
                        "prototypes the bonus counts over (bonus_over=view needs none)")
     if set_path is None:
-        raise EscError(f"--method {method} needs --set: the path of a set artifact "
+        raise EscError(f"--method {method.name} needs --set: the path of a set artifact "
                        "(esc build-set); the sf, vae and dataset are found through it")
     set_art = open_artifact(set_path, kind="set")
     sf_art = set_art.input_artifact("sf")
     dataset_ref = sf_art.inputs.get("dataset")
-    if method != "er" and dataset_ref and not input_paths(sf_art.path, dataset_ref):
+    if "dataset" not in needs and dataset_ref and not input_paths(sf_art.path, dataset_ref):
         console.print(f"[yellow]note:[/yellow] the set's dataset ({dataset_ref['id'][:12]}) is "
-                      f"not here; {method} does not need it (er does)", highlight=False,
+                      f"not here; {method.name} does not need it (er does)", highlight=False,
                       soft_wrap=True)
-    if method == "dqn-embodied" or counts:
+    pieces = Pretrained()
+    if "sf" in needs:
         from esc_cli.pretrain.embodied_set import load_set
         from esc_cli.pretrain.projection import Projection
         from esc_cli.pretrain.sf import load_sf
 
         prototypes, _ = load_set(set_art)
-        sf = load_sf(sf_art, "cpu").eval()
-        projection = Projection(torch.as_tensor(prototypes, dtype=torch.float32))
-        pieces = Pretrained({"set": set_art, "sf": sf_art}, sf=sf, projection=projection)
-        if method not in NEEDS_SET or method == "dqn-embodied":
-            return pieces
-        other = open_pretrained(method, set_path)  # er's dataset, dqn-vae's vae, besides
-        return Pretrained({**other.inputs, **pieces.inputs}, vae=other.vae, sf=sf,
-                          projection=projection, dataset=other.dataset)
-    if method == "dqn-vae":
+        pieces.sf = load_sf(sf_art, "cpu").eval()
+        pieces.projection = Projection(torch.as_tensor(prototypes, dtype=torch.float32))
+        pieces.inputs |= {"set": set_art, "sf": sf_art}
+    if "vae" in needs:
         from esc_cli.pretrain.vae import load_vae
 
         vae_art = sf_art.input_artifact("vae")
-        return Pretrained({"vae": vae_art}, vae=load_vae(vae_art, "cpu").eval())
-    dataset = sf_art.input_artifact("dataset")  # er
-    return Pretrained({"dataset": dataset}, dataset=dataset)
-
-
-# -- the side-by-side run ----------------------------------------------------------------
+        pieces.vae, pieces.inputs["vae"] = load_vae(vae_art, "cpu").eval(), vae_art
+    if "dataset" in needs:
+        pieces.dataset = pieces.inputs["dataset"] = sf_art.input_artifact("dataset")
+    return pieces

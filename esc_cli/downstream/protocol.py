@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from esc_cli.base.artifacts import EscError
+from esc_cli.methods.registry import get_method
 
 
 @dataclass(frozen=True)
@@ -53,7 +54,7 @@ def expand(name: str | None, method: str, eval_epsilon: tuple[float, ...] | None
     """The evaluation epsilons and ``--hp`` overrides a run gets: the protocol's values
     (``DEFAULT_PROTOCOL``'s when none is named), under what was given explicitly."""
     protocol = get_protocol(name if name is not None else DEFAULT_PROTOCOL)
-    hyper = {} if method == "random" else dict(protocol.hyper)
+    hyper = dict(protocol.hyper) if get_method(method).learns else {}
     return (eval_epsilon if eval_epsilon is not None else protocol.eval_epsilon,
             {**hyper, **overrides})
 

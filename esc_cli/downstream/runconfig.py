@@ -4,41 +4,58 @@ records in its manifest (hashed into its id), with the evaluation epsilons' curv
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from esc_cli.base.artifacts import EscError
-from esc_cli.downstream.hyper import DQNHyper, hyper_config
-from esc_cli.downstream.qnets import PRECISIONS
-from esc_cli.downstream.text import TEXT_DIM
+from esc_cli.base.options import option
 from esc_cli.envs import TaskSpec
+from esc_cli.methods.core import hyper_config
+from esc_cli.methods.registry import get_method
+from esc_cli.rl.qnets import PRECISIONS
+from esc_cli.rl.text import TEXT_DIM
 
-METHODS = ("dqn-embodied", "dqn", "er", "dqn-vae", "dqn-no-text")  # the paper's five
-RANDOM = "random"  # the uniform policy: the floor every report shows
-KNOWN_METHODS = (*METHODS, RANDOM)
 CURVE_COLUMNS = ("seed", "step", "success_rate", "mean_return")
 
 
 @dataclass(frozen=True)
 class FinetuneConfig:
-    task: str
-    method: str
-    seeds: int = 1
-    steps: int = 150_000
-    eval_every: int = 10_000
-    eval_episodes: int = 50
-    seed: int = 0
-    room_size: int | None = None
-    boxes: int | None = None
-    max_episode_steps: int | None = None
-    hyper: dict = field(default_factory=dict)  # overrides of the method's defaults
-    precision: str = "fp32"  # the networks' matmuls: fp32, or bf16 (esc_cli.downstream.qnets)
-    # the evaluation policy's epsilon: 0 is DESIGN.md's greedy evaluation; a tuple scores
-    # several policies in the same rounds, the first into curves.csv, each other into
-    # curves-eps<e>.csv (curves_file)
-    eval_epsilon: float | tuple[float, ...] = 0.0
+    """finetune's options: each field is a flag of ``esc finetune``; in a study file the
+    task's fields are a task's keys, ``method`` an arm's, and the others its run options."""
+
+    task: str = option(help="goal, pickup-grey-box, put-near, or a registered MiniGrid/BabyAI "
+                            "id.")
+    method: str = option(help="dqn-embodied, dqn, er, dqn-vae, dqn-no-text, or random (the "
+                              "uniform policy).")
+    seeds: int = option(1, "Independent runs, trained side by side.")
+    steps: int = option(150_000, "Env steps per seed.")
+    eval_every: int = option(10_000, "Env steps between greedy evaluations.")
+    eval_episodes: int = option(50, "Episodes per evaluation and seed.")
+    seed: int = option(0, "First seed: runs use seed ... seed+seeds-1.")
+    room_size: int | None = option(None, "Grid size with walls, for goal / pickup-grey-box / "
+                                         "put-near (default 8/6/6).")
+    boxes: int | None = option(None, "put-near: coloured boxes (default 1).")
+    max_episode_steps: int | None = option(None, "Built-in tasks: steps per episode (default "
+                                                 "100).")
+    # overrides of the method's defaults, given as --hp NAME=VALUE
+    hyper: dict = option(
+        help="Override a hyperparameter, NAME=VALUE (repeatable; see the README).",
+        default_factory=dict, flag="--hp", cli_type=list[str] | None, cli_default=None)
+    # the networks' matmuls (esc_cli.rl.qnets)
+    precision: str = option(
+        "fp32", "The networks' matmuls: fp32, or bf16 (weights, Adam and loss stay float32).")
+    # the evaluation policy's epsilon: 0 is a greedy evaluation; a tuple scores several
+    # policies in the same rounds, the first into curves.csv, each other into
+    # curves-eps<e>.csv (curves_file); given as text, none: the protocol's
+    eval_epsilon: float | tuple[float, ...] = option(
+        0.0, "The evaluation policy's epsilon (0: greedy); several, comma-separated (0,0.05), "
+             "score each policy in the same rounds. Default: the protocol's.",
+        cli_type=str | None, cli_default=None, show_default=False)
     # the --protocol name the options were expanded from: recorded in the manifest's
     # runtime, not in the config (the id follows the values, not the name)
-    protocol: str | None = None
+    protocol: str | None = option(
+        None, "A named protocol (paper, field: see the README) for the evaluation epsilon and "
+              "the DQN options; --hp and --eval-epsilon given explicitly win. Default: field.",
+        show_default=False)
 
     @property
     def eval_epsilons(self) -> tuple[float, ...]:
@@ -46,9 +63,7 @@ class FinetuneConfig:
         return tuple(float(e) for e in eps) if isinstance(eps, tuple | list) else (float(eps),)
 
     def validate(self) -> None:
-        if self.method not in KNOWN_METHODS:
-            raise EscError(f"--method {self.method}: unknown; known methods: "
-                           f"{', '.join(KNOWN_METHODS)}")
+        get_method(self.method)  # one line naming the known methods if it is not one
         if self.precision not in PRECISIONS:
             raise EscError(f"--precision {self.precision}: unknown; choose one of "
                            f"{', '.join(PRECISIONS)}")
@@ -72,19 +87,21 @@ def curves_file(eps: float, primary: float) -> str:
     return "curves.csv" if eps == primary else f"curves-eps{eps:g}.csv"
 
 
-def run_config(config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper) -> dict:
+def run_config(config: FinetuneConfig, spec: TaskSpec, hyper) -> dict:
     """The manifest config: every option, defaults resolved (hashed into the run's id).
 
-    ``random`` records no evaluation epsilon: the uniform policy is the same at any."""
-    if config.method == RANDOM:
-        return {"method": RANDOM, "task": config.task, "task_params": spec.params(),
+    A method that does not learn (``random``) records no evaluation epsilon: the uniform
+    policy is the same at any."""
+    method = get_method(config.method)
+    if not method.learns:
+        return {"method": config.method, "task": config.task, "task_params": spec.params(),
                 "seeds": config.seeds, "seed": config.seed, "steps": config.steps,
                 "eval_every": config.eval_every, "eval_episodes": config.eval_episodes}
     return {
         "method": config.method,
         "task": config.task,
         "task_params": spec.params(),
-        "text_dim": 0 if config.method == "dqn-no-text" else TEXT_DIM,
+        "text_dim": TEXT_DIM if method.text else 0,
         "seeds": config.seeds,
         "seed": config.seed,
         "steps": config.steps,

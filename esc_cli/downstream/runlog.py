@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from esc_cli.base.tblog import ScalarLog
-from esc_cli.downstream.hyper import epsilon
+from esc_cli.rl.schedules import epsilon
 
 if TYPE_CHECKING:
     from esc_cli.downstream.runner import Runner

@@ -8,16 +8,18 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from esc_cli.downstream.agents import Agent
-from esc_cli.downstream.bonus import CountBonus
 from esc_cli.downstream.evaluation import env_seed, score_episodes
-from esc_cli.downstream.hyper import DQNHyper, epsilon, needs_counts_set
 from esc_cli.downstream.pretrained import Pretrained
 from esc_cli.downstream.runconfig import FinetuneConfig
-from esc_cli.downstream.tables import PretrainData, Replay, ViewTable, sf_projector
-from esc_cli.downstream.text import TextTable
 from esc_cli.envs import TaskEnv, TaskSpec
+from esc_cli.methods.core import Setup
+from esc_cli.methods.registry import get_method
 from esc_cli.pretrain.domains import N_ACTIONS, VIEW
+from esc_cli.rl.bonus import CountBonus, needs_counts_set
+from esc_cli.rl.replay import Replay
+from esc_cli.rl.schedules import epsilon
+from esc_cli.rl.tables import ViewTable, sf_projector
+from esc_cli.rl.text import TextTable
 
 
 def seed_rng(seed: int, stream: int) -> np.random.Generator:
@@ -27,37 +29,29 @@ def seed_rng(seed: int, stream: int) -> np.random.Generator:
 class Runner:
     """Everything one side-by-side run holds: envs, tables, replay, agent; step by step."""
 
-    def __init__(self, config: FinetuneConfig, spec: TaskSpec, hyper: DQNHyper,
-                 pretrained: Pretrained):
+    def __init__(self, config: FinetuneConfig, spec: TaskSpec, hyper, pretrained: Pretrained):
         self.config, self.spec, self.hyper = config, spec, hyper
         self.seeds = [config.seed + i for i in range(config.seeds)]
         n = len(self.seeds)
-        method = config.method
-        features = {}
-        if method == "dqn-vae":
-            features["phi"] = pretrained.vae.encode_mean
-        if method == "dqn-embodied" and hyper.v_input == "psi":
-            features["psi"] = pretrained.sf  # (B, 6, d): V_proj's input is psi itself
-        elif method == "dqn-embodied":
-            features["protos"] = sf_projector(pretrained.sf, pretrained.projection)
+        method = get_method(config.method)
+        features = method.features(hyper, pretrained)
         if needs_counts_set(hyper) and hyper.bonus_over == "prototype":
             features["protos"] = sf_projector(pretrained.sf, pretrained.projection)
         self.bonus = None
-        if hyper.bonus > 0:  # a variant of ours: the count bonus (esc_cli.downstream.bonus)
+        if hyper.bonus > 0:  # a variant of ours: the count bonus (esc_cli.rl.bonus)
             groups = (len(pretrained.projection.prototypes) if needs_counts_set(hyper)
                       else None)
             self.bonus = CountBonus(hyper, self.seeds, groups)
         self.views = ViewTable(features)
-        self.texts = None if method == "dqn-no-text" else TextTable()
+        self.texts = TextTable() if method.text else None
         self.envs = [TaskEnv(spec) for _ in range(n)]
-        self.pretrain = None
-        if method == "er":
+        mission = ""  # the task's mission, for pre-training data that has no text of its own
+        if "dataset" in method.needs:
             mission = self.envs[0].reset(seed=0)[1].rsplit(" and I have ", 1)[0]
-            self.pretrain = PretrainData(pretrained.dataset, mission, self.texts)
         self.views.ids(np.zeros((1, VIEW, VIEW, 3), np.uint8))  # featurise once: sizes known
-        self.agent = Agent(method, hyper, self.seeds, self.views, self.texts, pretrained,
-                           config.precision)
-        self.learns_returns = method == "dqn-embodied" and hyper.v_target == "return"
+        self.agent = method(hyper, Setup(self.seeds, self.views, self.texts, pretrained,
+                                         config.precision, mission))
+        self.learns_returns = method.replay_returns(hyper)
         self.replay = Replay(n, min(hyper.buffer_size, config.steps),
                              returns=self.learns_returns)
         # each seed's own streams: exploration coins and random actions, replay sampling
@@ -171,67 +165,8 @@ class Runner:
         return bonus
 
     def sample(self) -> dict:
-        """One batch (N, B) per seed from its own replay (er: plus the whole dataset)."""
-        h, replay, agent = self.hyper, self.replay, self.agent
-        total = replay.size + (len(self.pretrain) if self.pretrain is not None else 0)
-        rows = torch.from_numpy(np.stack([r.integers(0, total, h.batch_size)
-                                          for r in self.sample_rngs]))  # (N, B)
-        if self.pretrain is None:
-            b = self._own(rows)
-            batch = {"input": agent.inputs(None, b["obs"], b["text"]),
-                     "next_input": agent.inputs(None, b["next_obs"], b["next_text"])}
-            if self.config.method == "dqn-embodied":
-                batch["protos"] = self.v_keys(b["obs"]).gather(
-                    -1, b["action"][..., None]).squeeze(-1)  # (N, B)
-                batch["next_protos"] = self.v_keys(b["next_obs"])  # (N, B, 6)
-                if self.hyper.v_role == "shaping":  # Phi(x) needs all 6 pairs of x
-                    batch["protos_all"] = self.v_keys(b["obs"])  # (N, B, 6)
-            if "discount" in b:
-                batch["discount"] = b["discount"]
-            if self.learns_returns:  # V_proj's target and which rows have one yet (N, B)
-                batch["return_to_go"] = b["return_to_go"]
-                batch["return_known"] = b["return_known"]
-            return {**batch, "reward": b["reward"], "terminated": b["terminated"],
-                    "action": b["action"]}
-        return self._sample_er(rows)
-
-    def _own(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The seeds' own transitions at ``rows`` (N, B): one-step, or with ``n_step`` > 1
-        the n-step sums and their discounts (:meth:`Replay.sample_n_step`)."""
-        if self.hyper.n_step == 1:
-            return self.replay.sample(rows)
-        return self.replay.sample_n_step(rows, self.hyper.n_step, self.hyper.gamma)
-
-    def v_keys(self, rows: torch.Tensor) -> torch.Tensor:
-        """Keys (..., 6) into :meth:`Agent.v_vectors` of view rows (...) for each action: the
-        prototype index of Pi(x, a), or with ``v_input=psi`` the psi table's row x * 6 + a."""
-        if self.hyper.v_input == "psi":
-            return rows[..., None] * N_ACTIONS + torch.arange(N_ACTIONS)
-        return self.views.values["protos"][rows]
-
-    def _sample_er(self, rows: torch.Tensor) -> dict:
-        pre, replay, agent = self.pretrain, self.replay, self.agent
-        m = len(pre)
-        from_pre = rows < m  # (N, B): rows [0, m) are the dataset's, the rest the seed's own
-        own = self._own((rows - m).clamp(0, max(replay.size - 1, 0)))
-        dataset = pre.sample(rows.clamp(max=m - 1))
-        mask5 = from_pre[..., None, None, None]
-
-        def pick(pre_value, own_value):
-            return torch.where(from_pre, pre_value, own_value)
-
-        obs = torch.where(mask5, dataset["obs"], self.views.views[own["obs"]])
-        next_obs = torch.where(mask5, dataset["next_obs"], self.views.views[own["next_obs"]])
-        text = pick(dataset["text"], own["text"])
-        next_text = pick(dataset["next_text"], own["next_text"])
-        batch = {"input": agent.inputs(obs, None, text),
-                 "next_input": agent.inputs(next_obs, None, next_text),
-                 "reward": pick(torch.zeros(()), own["reward"]),
-                 "terminated": pick(dataset["terminated"], own["terminated"]),
-                 "action": pick(dataset["action"], own["action"])}
-        if "discount" in own:  # the dataset's samples stay one-step (their reward is 0)
-            batch["discount"] = pick(torch.full((), self.hyper.gamma), own["discount"])
-        return batch
+        """One batch (N, B) per seed, as the method draws it (its own replay, er's dataset)."""
+        return self.agent.sample(self.replay, self.sample_rngs)
 
     @torch.no_grad()
     def evaluate(self, round_: int, eps: float = 0.0) -> tuple[np.ndarray, np.ndarray]:

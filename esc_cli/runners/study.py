@@ -41,16 +41,12 @@ from esc_cli.base.keep import keep_curves
 from esc_cli.base.raysession import check_backend, import_ray
 from esc_cli.base.writelock import holder
 from esc_cli.downstream.finetune import prepare_run, read_progress
+from esc_cli.methods.registry import get_method
 from esc_cli.runners.scheduler import Job, run_local, run_ray
 from esc_cli.runners.studyfile import Cell, Study, picks
 
 STATES = ("complete", "partial", "missing")
 STATE_STYLE = {"complete": "green", "partial": "yellow", "missing": "red"}
-# env steps per second of one run in one process (all its seeds side by side), measured on
-# the 2-core machine that ran docs/verdict/runs (16 seeds, 150k steps): the estimate's
-# rate for a method no run of the study has measured yet
-DEFAULT_RATES = {"dqn-embodied": 620, "dqn": 950, "er": 1020, "dqn-vae": 1100,
-                 "dqn-no-text": 1480, "random": 100_000}
 
 
 @dataclass(frozen=True)
@@ -141,7 +137,7 @@ def estimates(rows: list[Row]) -> dict[str, float]:
     or whole where it has not said one)."""
     rates = measured_rates(rows)
     return {row.cell.key: (row.cell.config.steps - (row.step or 0)) * row.cell.config.seeds
-            / rates.get(row.cell.config.method, DEFAULT_RATES[row.cell.config.method])
+            / rates.get(row.cell.config.method, get_method(row.cell.config.method).rate)
             for row in rows if row.state != "complete"}
 
 
@@ -213,7 +209,7 @@ def run(study: Study, backend: str = "local", address: str | None = None, worker
                      f"with {workers} worker{'s' if workers > 1 else ''}")
             console.print(f"{len(todo)} runs to do: {_duration(total)} of one core, {where} "
                           "(rates measured on the study's complete runs, else "
-                          "esc_cli.runners.study.DEFAULT_RATES)", highlight=False)
+                          "each method's rate in esc_cli/methods/)", highlight=False)
         return rows
     for row in rows:  # a full run finished earlier, not kept yet
         if row.state == "complete" and row.path == row.cell.work:

@@ -34,9 +34,10 @@ from esc_cli.analysis.report import (
     steps_to_threshold,
 )
 from esc_cli.analysis.reportplots import colour_of
-from esc_cli.analysis.runlabels import BASELINE, CONFIDENCE, RANDOM, method_sort_key, shown
+from esc_cli.analysis.runlabels import CONFIDENCE, method_sort_key, shown
 from esc_cli.analysis.verdicts import compare, pays_off
 from esc_cli.base.artifacts import EscError, open_artifact
+from esc_cli.methods.registry import BASELINE, RANDOM
 from esc_cli.runners.study import status
 from esc_cli.runners.studyfile import Study
 

@@ -23,11 +23,19 @@ import math
 
 import numpy as np
 
-from esc_cli.downstream.hyper import DQNHyper, annealed
+from esc_cli.rl.schedules import annealed
+
+BONUS_OVER = ("prototype", "random", "view")  # prototype and random need --set
+BONUS_SCOPES = ("run", "episode")
+
+
+def needs_counts_set(hyper) -> bool:
+    """The bonus counts over the set's prototypes (or as many random groups): it needs --set."""
+    return getattr(hyper, "bonus", 0.0) > 0 and hyper.bonus_over in ("prototype", "random")
 
 
 class CountBonus:
-    def __init__(self, hyper: DQNHyper, seeds: list[int], groups: int | None):
+    def __init__(self, hyper, seeds: list[int], groups: int | None):
         self.hyper, self.seeds, self.groups = hyper, seeds, groups
         self.counts: list[dict] = [{} for _ in seeds]  # per seed: key -> visits
 

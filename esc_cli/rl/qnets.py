@@ -231,3 +231,13 @@ def per_seed_loss(pred: torch.Tensor, target: torch.Tensor, loss: str = "mse",
         return each.mean(dim=1).sum()
     each = torch.where(mask > 0, each, torch.zeros(()))  # a masked row's target may be junk
     return (each.sum(dim=1) / mask.sum(dim=1).clamp(min=1.0)).sum()
+
+
+def clip_grad_norm_per_seed(params, max_norm: float) -> None:
+    """Scale each seed's gradient (slice s of every (N, ...) parameter) to a norm of at most
+    ``max_norm``, seed by seed, so clipping one seed never touches another."""
+    grads = [p.grad for p in params if p.grad is not None]
+    norms = torch.stack([g.flatten(1).square().sum(dim=1) for g in grads]).sum(dim=0).sqrt()
+    scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)  # (N,)
+    for g in grads:
+        g.mul_(scale.view(-1, *([1] * (g.dim() - 1))))

@@ -1,0 +1,2 @@
+"""The downstream methods, one file each, and their registry (:mod:`esc_cli.methods.registry`).
+Imports the base, pre-training, envs and rl layers."""
