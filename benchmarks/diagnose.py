@@ -18,14 +18,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+from esc_cli.downstream.tables import ViewTable, sf_projector
 
 from esc_cli.analysis import diagnose as dg
 from esc_cli.base.artifacts import open_artifact
-from esc_cli.downstream.tables import ViewTable, sf_projector
+from esc_cli.base.device import torch_threads
 from esc_cli.envs import resolve_task
 from esc_cli.pretrain.domains import N_ACTIONS
 from esc_cli.pretrain.embodied_set import load_set
-from esc_cli.pretrain.networks import torch_threads
 from esc_cli.pretrain.projection import Projection
 from esc_cli.pretrain.sf import load_sf
 

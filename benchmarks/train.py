@@ -24,9 +24,9 @@ import torch
 
 from esc_cli.base.artifacts import open_artifact
 from esc_cli.base.data import RandomBatches, open_dataset, split
-from esc_cli.pretrain.networks import VAE, DomainClassifier, JSDDiscriminator, SFNet
-from esc_cli.pretrain.sf import FIELDS, Heads, SFConfig, polyak, step_losses
-from esc_cli.pretrain.vae import to_tensor
+from esc_cli.base.device import to_tensor
+from esc_cli.pretrain.networks import VAE, DomainClassifier, JSDDiscriminator, SFNet, polyak
+from esc_cli.pretrain.sf import FIELDS, Heads, SFConfig, step_losses
 
 
 def rate(fn, steps: int, batch_size: int) -> float:

@@ -38,9 +38,9 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
+from esc_cli.base.device import torch_threads
 from esc_cli.downstream.evaluation import env_seed
 from esc_cli.envs import TaskEnv
-from esc_cli.pretrain.networks import torch_threads
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from greedy_actions import load_runner  # noqa: E402 (examples/, next to this one)

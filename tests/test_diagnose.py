@@ -8,17 +8,17 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from esc_cli.downstream.tables import ViewTable, sf_projector
 from safetensors.torch import save_file
 from typer.testing import CliRunner
 
 from esc_cli.analysis import diagnose as dg
 from esc_cli.analysis import offline
 from esc_cli.base.artifacts import ArtifactWriter, open_artifact
+from esc_cli.base.device import torch_threads
 from esc_cli.cli import app
-from esc_cli.downstream.tables import ViewTable, sf_projector
 from esc_cli.envs import resolve_task
 from esc_cli.pretrain.embodied_set import SET_FILE
-from esc_cli.pretrain.networks import torch_threads
 from esc_cli.pretrain.projection import Projection
 from esc_cli.pretrain.sf import load_sf
 

@@ -1,6 +1,6 @@
 import torch
 
-from esc_cli.pretrain.networks import torch_threads
+from esc_cli.base.device import torch_threads
 
 DENORMAL = 1e-39  # below float32's smallest normal number, 1.18e-38
 

@@ -18,10 +18,10 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from esc_cli.base import raysession
+from esc_cli.base.device import torch_threads
 from esc_cli.cli import app
 from esc_cli.downstream import finetune as ft
 from esc_cli.pretrain.collect import CollectConfig, collect
-from esc_cli.pretrain.networks import torch_threads
 from esc_cli.runners import raybackend
 
 # one worker runs every test that starts Ray: a second instance at the same time would break

@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from esc_cli.base.artifacts import EscError
 from esc_cli.base.data import open_dataset
+from esc_cli.base.stage import CHECKPOINT
 from esc_cli.cli import app
 from esc_cli.pretrain import sf as sf_stage
 from esc_cli.pretrain import vae as vae_stage
@@ -211,7 +212,7 @@ def test_train_sf_manifest_metrics_and_lineage(tiny_sf, tiny_dataset, tiny_vae):
         assert name in metrics
     assert metrics["chance"] == pytest.approx(1 / 3)
     assert 0 <= metrics["domain_probe_accuracy"] <= 1
-    assert not (tiny_sf.path / sf_stage.CHECKPOINT).exists()
+    assert not (tiny_sf.path / CHECKPOINT).exists()
 
 
 def test_load_sf_round_trip(tiny_sf):

@@ -12,6 +12,7 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from esc_cli.base.artifacts import EscError
+from esc_cli.base.stage import CHECKPOINT
 from esc_cli.cli import app
 from esc_cli.pretrain import vae as vae_stage
 from esc_cli.pretrain.networks import CATEGORIES, ONE_HOT_DIM, VAE, one_hot_view
@@ -63,7 +64,7 @@ def test_train_vae_writes_a_model_and_metrics(tiny_vae, tiny_dataset):
     assert metrics["elbo"] < 0
     assert 0 <= metrics["recon_accuracy_object"] <= 1
     assert metrics["heldout_samples"] == 3 * 70  # the last 10% of each domain's 700 rows
-    assert not (tiny_vae.path / vae_stage.CHECKPOINT).exists()
+    assert not (tiny_vae.path / CHECKPOINT).exists()
 
 
 def test_training_lowers_the_heldout_loss(tiny_dataset, tiny_vae, tmp_path):
@@ -109,7 +110,7 @@ def test_interrupted_run_leaves_no_artifact_and_resumes_bit_identically(
             train(tiny_dataset, out, checkpoint_every=15)
     assert not (out / "manifest.json").exists()
     partial = out.parent / ".vae.partial"
-    assert (partial / vae_stage.CHECKPOINT).exists()
+    assert (partial / CHECKPOINT).exists()
     resumed, _ = train(tiny_dataset, out, checkpoint_every=15, resume=True)
     assert resumed.metrics["steps_resumed_from"] == 30
     assert resumed.id == tiny_vae.id

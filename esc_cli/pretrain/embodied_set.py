@@ -223,8 +223,8 @@ def build_set(config: BuildSetConfig, dataset: Path | str, sf: Path | str,
               out: Path | None = None, device: str = "cpu", force: bool = False,
               quiet: bool = False) -> tuple[Artifact, bool]:
     """Run the stage; returns the artifact and whether it already existed (skipped)."""
+    from esc_cli.base.device import resolve_device
     from esc_cli.pretrain.sf import load_sf
-    from esc_cli.pretrain.vae import resolve_device
 
     config.validate()
     dev = resolve_device(device)

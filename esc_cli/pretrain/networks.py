@@ -9,7 +9,6 @@ and state are one-hot encoded (:func:`one_hot_view`), never fed as real numbers.
 from __future__ import annotations
 
 import math
-from contextlib import contextmanager
 
 import torch
 import torch.nn.functional as F
@@ -26,28 +25,6 @@ ONE_HOT_PER_CELL = sum(CATEGORIES)  # 20
 CATEGORY_OFFSETS = (0, CATEGORIES[0], CATEGORIES[0] + CATEGORIES[1])  # (0, 11, 17)
 ONE_HOT_DIM = CELLS * ONE_HOT_PER_CELL  # 980
 LOG4 = math.log(4.0)
-
-
-@contextmanager
-def torch_threads(threads: int):
-    """Train on the CPU with ``threads`` torch threads (0: leave as is) and denormals
-    flushed to zero, both restored afterwards.
-
-    Flushing matters: late in training Adam's second moments (squared small gradients)
-    fall below float32's normal range, and arithmetic on denormals is up to ~20x slower
-    on x86; a batched 16-seed DQN update spent 5x longer in Adam because of it. Values
-    under 1.2e-38 becoming 0 changes no result that matters. It is set on the calling
-    thread, which is the one doing the work with one torch thread.
-    """
-    before = torch.get_num_threads()
-    if threads:
-        torch.set_num_threads(threads)
-    torch.set_flush_denormal(True)
-    try:
-        yield
-    finally:
-        torch.set_flush_denormal(False)  # torch's default; it offers no getter to restore
-        torch.set_num_threads(before)
 
 
 def one_hot_view(obs: torch.Tensor) -> torch.Tensor:
@@ -185,6 +162,13 @@ def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
     """Identity forward; multiplies the gradient by ``scale`` backward
     (``scale = -lambda`` is a gradient-reversal layer)."""
     return _ScaleGrad.apply(x, scale)
+
+
+def polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """The target network a step ``tau`` towards the online one (Polyak averaging)."""
+    with torch.no_grad():
+        for t, o in zip(target.parameters(), online.parameters(), strict=True):
+            t.lerp_(o, tau)
 
 
 def within_domain_shuffle(domain: torch.Tensor, generator: torch.Generator) -> torch.Tensor:

@@ -21,53 +21,42 @@ scales what reaches psi. Both heads see (1 - gamma) * psi, which has the scale o
 from __future__ import annotations
 
 import copy
-import time
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors.torch import save_file
 
 from esc_cli.base.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
 from esc_cli.base.configfields import added, recorded
-from esc_cli.base.console import progress
-from esc_cli.base.data import OBS_SHAPE, LoaderState, RandomBatches, open_dataset
-from esc_cli.base.tblog import ScalarLog
+from esc_cli.base.data import RandomBatches, open_dataset
+from esc_cli.base.device import resolve_device, to_tensor, torch_threads
+from esc_cli.base.stage import Stage, check_runtime, recent_means, restore_steps, train_steps
 from esc_cli.pretrain.networks import (
-    CATEGORIES,
     N_ACTIONS,
     DomainClassifier,
     JSDDiscriminator,
     SFNet,
     jsd_mi,
     one_hot_view,
+    polyak,
     scale_grad,
-    torch_threads,
     within_domain_shuffle,
 )
 from esc_cli.pretrain.vae import (
-    LOG_EVERY,
-    Rate,
-    check_runtime,
+    check_vae_fits,
     dataset_layout,
     eval_ranges,
     load_trained,
     load_vae,
     read_ranges,
-    resolve_device,
-    rng_state,
-    save_checkpoint,
-    set_rng_state,
-    to_tensor,
 )
 
-MODEL_FILE = "model.safetensors"
-CHECKPOINT = "checkpoint.pt"
 FIELDS = ("obs", "action", "next_obs", "domain", "terminated")
 CUMULANTS = ("current", "next")  # phi(x) (Eq. 2-3) or phi(x') (Eq. 1)
+NETS = ("sf", "classifier", "discriminator", "target")  # the heads a checkpoint holds
 
 
 @dataclass(frozen=True)
@@ -126,21 +115,6 @@ def load_sf(sf_artifact: Artifact | str | Path, device: str = "cpu") -> SFNet:
         latent_dim=int(config["latent_dim"]), hidden=int(config["hidden"]),
         n_actions=int(config.get("n_actions", N_ACTIONS))))
     return model.to(device).eval()
-
-
-def check_vae_fits(vae: Artifact, dataset: Artifact) -> None:
-    """Refuse a vae trained on another observation layout than this dataset's."""
-    config = vae.config
-    obs_shape = tuple(dataset.manifest.get("shapes", {}).get("obs", [None])[1:])
-    if tuple(config.get("obs_shape", ())) != obs_shape or obs_shape != OBS_SHAPE:
-        raise EscError(f"{vae.path}: this vae was trained on views of shape "
-                       f"{config.get('obs_shape')}, the dataset holds {list(obs_shape)}; "
-                       "train a vae on this dataset")
-    if list(config.get("categories", ())) != list(CATEGORIES):
-        raise EscError(f"{vae.path}: this vae one-hot encodes {config.get('categories')} "
-                       f"categories per channel, this esc uses {list(CATEGORIES)}; retrain it")
-    if "latent_dim" not in config or "hidden" not in config:
-        raise EscError(f"{vae.path}: the vae manifest lacks latent_dim/hidden; it is damaged")
 
 
 # -- the losses of one step ------------------------------------------------------------------
@@ -203,12 +177,6 @@ def train_adversary(heads: Heads, batch: dict, config: SFConfig,
         optimizer.zero_grad()
         F.cross_entropy(heads.classifier(z), domain).backward()
         optimizer.step()
-
-
-def polyak(target: torch.nn.Module, online: torch.nn.Module, tau: float) -> None:
-    with torch.no_grad():
-        for t, o in zip(target.parameters(), online.parameters(), strict=True):
-            t.lerp_(o, tau)
 
 
 # -- evaluation ------------------------------------------------------------------------------
@@ -284,6 +252,62 @@ def evaluate(heads: Heads, vae, held: dict, config: SFConfig, device: torch.devi
 
 
 # -- the stage -------------------------------------------------------------------------------
+@dataclass
+class Learner:
+    """What train-sf trains and its checkpoint holds: the heads, their optimizers (the
+    classifier's own when ``adversary_steps`` > 1) and the within-domain shuffle's RNG."""
+    config: SFConfig
+    heads: Heads
+    optimizer: torch.optim.Optimizer
+    adversary_opt: torch.optim.Optimizer | None
+    shuffle_gen: torch.Generator
+
+    @classmethod
+    def build(cls, config: SFConfig, latent_dim: int, n_domains: int,
+              device: torch.device) -> Learner:
+        torch.manual_seed(config.seed)
+        sf = SFNet(latent_dim, config.hidden).to(device)
+        heads = Heads(sf=sf, target=copy.deepcopy(sf).requires_grad_(False),
+                      classifier=DomainClassifier(latent_dim, n_domains, config.head_hidden,
+                                                  config.adversary_norm).to(device),
+                      discriminator=JSDDiscriminator(latent_dim, config.head_hidden).to(device))
+        own_steps = config.adversary_steps > 1  # the classifier then learns in its own steps
+        in_joint_step = [*([] if own_steps else heads.classifier.parameters()),
+                         *heads.discriminator.parameters()]
+        optimizer = torch.optim.Adam([{"params": sf.parameters(), "lr": config.lr},
+                                      {"params": in_joint_step, "lr": config.head_lr}])
+        adversary_opt = (torch.optim.Adam(heads.classifier.parameters(), lr=config.head_lr)
+                         if own_steps else None)
+        return cls(config, heads, optimizer, adversary_opt,
+                   torch.Generator().manual_seed(config.seed))
+
+    def step(self, batch: dict, phi: torch.Tensor) -> dict:
+        """One training step on a batch whose cumulant is ``phi`` (B,d); its numbers."""
+        if self.adversary_opt is not None:
+            train_adversary(self.heads, batch, self.config, self.adversary_opt)
+        loss, parts = step_losses(self.heads, phi, batch, self.config, self.shuffle_gen)
+        self.optimizer.zero_grad()
+        loss.backward()
+        self.optimizer.step()
+        polyak(self.heads.target, self.heads.sf, self.config.tau)
+        return parts
+
+    def state(self) -> dict:
+        return {**{name: getattr(self.heads, name).state_dict() for name in NETS},
+                "optimizer": self.optimizer.state_dict(),
+                "shuffle_rng": self.shuffle_gen.get_state(),
+                **({"adversary_optimizer": self.adversary_opt.state_dict()}
+                   if self.adversary_opt is not None else {})}
+
+    def load(self, saved: dict) -> None:
+        for name in NETS:
+            getattr(self.heads, name).load_state_dict(saved[name])
+        self.optimizer.load_state_dict(saved["optimizer"])
+        if self.adversary_opt is not None:
+            self.adversary_opt.load_state_dict(saved["adversary_optimizer"])
+        self.shuffle_gen.set_state(saved["shuffle_rng"])
+
+
 def train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path | None = None,
              device: str = "cpu", checkpoint_every: int = 500, resume: bool = False,
              force: bool = False, quiet: bool = False, threads: int = 0,
@@ -307,115 +331,51 @@ def _train_sf(config: SFConfig, dataset: Path | str, vae: Path | str, out: Path 
     group = open_dataset(ds)
     n_domains, per_domain, train_ranges, heldout = dataset_layout(ds, config.holdout)
     vae_net = load_vae(vae_artifact, device=str(dev))
-    latent_dim = vae_net.latent_dim
-    full_config = {**recorded(config), "latent_dim": latent_dim, "n_domains": n_domains,
+    full_config = {**recorded(config), "latent_dim": vae_net.latent_dim, "n_domains": n_domains,
                    "n_actions": N_ACTIONS}
     writer = ArtifactWriter("sf", full_config, inputs={"dataset": ds, "vae": vae_artifact},
                             out=out, force=force,
                             runtime={"device": str(dev), "checkpoint_every": checkpoint_every,
                                      "tensorboard": tensorboard})
-    existing = writer.existing()
-    if existing is not None:
+    if (existing := writer.existing()) is not None:
         return existing, True
     loader = RandomBatches(group, train_ranges, config.batch_size, FIELDS, seed=config.seed)
-    can_resume = resume and writer.resumable() and not force
-    partial = writer.begin()
-    checkpoint = partial / CHECKPOINT
+    stage = Stage(writer, "train-sf", config.steps, quiet=quiet, tensorboard=tensorboard)
+    saved = stage.begin(resume, map_location=dev)
+    learner = Learner.build(config, vae_net.latent_dim, n_domains, dev)
+    if saved is not None:
+        learner.load(saved)
+    step = restore_steps(saved, loader, dev)
 
-    torch.manual_seed(config.seed)
-    sf = SFNet(latent_dim, config.hidden).to(dev)
-    heads = Heads(sf=sf, target=copy.deepcopy(sf).requires_grad_(False),
-                  classifier=DomainClassifier(latent_dim, n_domains, config.head_hidden,
-                                              config.adversary_norm).to(dev),
-                  discriminator=JSDDiscriminator(latent_dim, config.head_hidden).to(dev))
-    trained_nets = {"sf": heads.sf, "classifier": heads.classifier,
-                    "discriminator": heads.discriminator}
-    own_steps = config.adversary_steps > 1  # the classifier then learns in its own steps
-    heads_in_joint_step = [*([] if own_steps else heads.classifier.parameters()),
-                           *heads.discriminator.parameters()]
-    optimizer = torch.optim.Adam([
-        {"params": heads.sf.parameters(), "lr": config.lr},
-        {"params": heads_in_joint_step, "lr": config.head_lr},
-    ])
-    adversary_opt = (torch.optim.Adam(heads.classifier.parameters(), lr=config.head_lr)
-                     if own_steps else None)
-    shuffle_gen = torch.Generator().manual_seed(config.seed)
-    step = 0
-    if can_resume and checkpoint.is_file():
-        saved = torch.load(checkpoint, map_location=dev, weights_only=False)
-        for name, net in trained_nets.items():
-            net.load_state_dict(saved[name])
-        heads.target.load_state_dict(saved["target"])
-        optimizer.load_state_dict(saved["optimizer"])
-        if adversary_opt is not None:
-            adversary_opt.load_state_dict(saved["adversary_optimizer"])
-        step = saved["step"]
-        loader.state = LoaderState(**saved["loader"])
-        set_rng_state(saved["rng"], dev)
-        shuffle_gen.set_state(saved["shuffle_rng"])
-    resumed_from = step
+    def one_step(batch: dict) -> dict:
+        phi = vae_net.encode_mean(cumulant_views(batch, config.cumulant))  # (B,d), frozen
+        return learner.step(batch, phi)
 
-    history: list[dict] = []
-    t0 = time.perf_counter()
-    log = ScalarLog(partial, tensorboard, resume_step=step)
-    with log, progress(quiet) as bar:
-        task = bar.add_task("train-sf", total=config.steps, completed=step,
-                            status=f"resumed at step {step}" if step else "")
-        batches = iter(loader)
-        rate = Rate(step, config.batch_size)
-        while step < config.steps:
-            batch = to_tensor(next(batches), dev)
-            phi = vae_net.encode_mean(cumulant_views(batch, config.cumulant))  # (B,d), frozen
-            if adversary_opt is not None:
-                train_adversary(heads, batch, config, adversary_opt)
-            loss, parts = step_losses(heads, phi, batch, config, shuffle_gen)
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            polyak(heads.target, heads.sf, config.tau)
-            step += 1
-            history.append(parts)
-            if step % 25 == 0 or step == config.steps:
-                recent = {k: np.mean([h[k] for h in history[-25:]]) for k in parts}
-                bar.update(task, completed=step, status=(
-                    f"td {recent['td']:.4f}  mi {recent['mi']:.3f}  "
-                    f"adv_ce {recent['adv_ce']:.3f}  adv_acc {recent['adv_acc']:.2f}"))
-            if step % LOG_EVERY == 0 or step == config.steps:
-                recent = {k: float(np.mean([h[k] for h in history[-LOG_EVERY:]])) for k in parts}
-                log.scalars(step, {"loss/td": recent["td"], "loss/adversary_ce": recent["adv_ce"],
-                                   "train/mi_jsd": recent["mi"],
-                                   "train/adversary_accuracy": recent["adv_acc"],
-                                   "train/samples_per_s": rate(step)})
-            if step % checkpoint_every == 0 and step < config.steps:
-                save_checkpoint(checkpoint, {
-                    **{name: net.state_dict() for name, net in trained_nets.items()},
-                    "target": heads.target.state_dict(), "optimizer": optimizer.state_dict(),
-                    "step": step, "loader": asdict(loader.state), "rng": rng_state(dev),
-                    "shuffle_rng": shuffle_gen.get_state(),
-                    **({"adversary_optimizer": adversary_opt.state_dict()}
-                       if adversary_opt is not None else {})})
-        batches.close()
-        seconds = time.perf_counter() - t0
+    with stage.running(step):
+        history, loop = train_steps(stage, loader, step, dev, one_step,
+                                    checkpoint_every=checkpoint_every, state=learner.state,
+                                    status=_status, scalars=_scalars)
         held = read_ranges(group, eval_ranges(heldout, config.eval_per_domain), FIELDS)
-        metrics = evaluate(heads, vae_net, held, config, dev, n_domains)
+        metrics = evaluate(learner.heads, vae_net, held, config, dev, n_domains)
         # the MI estimate and the domain probes on held-out rows, at the last step
-        log.scalars(step, {f"heldout/{k}": v for k, v in metrics.items()})
-    trained = (step - resumed_from) * config.batch_size
-    last = history[-100:]
+        stage.log.scalars(loop["steps"], {f"heldout/{k}": v for k, v in metrics.items()})
     writer.metrics = {
         **{k: v if k == "chance" else round(v, 5) for k, v in metrics.items()},
-        **({f"train_{k}_last": round(float(np.mean([h[k] for h in last])), 5)
-            for k in last[0]} if last else {}),
+        **{f"train_{k}_last": round(v, 5) for k, v in recent_means(history[-100:]).items()},
         "heldout_samples": len(held["obs"]),
-        "steps": step,
-        "steps_resumed_from": resumed_from,
-        "seconds": round(seconds, 3),
-        "samples_per_s": round(trained / seconds, 1) if seconds > 0 else None,
-        "loader_rows_read": loader.rows_read,
+        **loop,
     }
-    state = {k: v.detach().cpu().contiguous() for k, v in heads.sf.state_dict().items()}
-    save_file(state, str(partial / MODEL_FILE))
-    writer.shapes = {k: list(v.shape) for k, v in state.items()}
-    writer.dtypes = {k: str(v.dtype).removeprefix("torch.") for k, v in state.items()}
-    checkpoint.unlink(missing_ok=True)
-    return writer.commit(), False
+    stage.save_weights(learner.heads.sf.state_dict())
+    return stage.commit(), False
+
+
+def _status(recent: list[dict]) -> str:
+    r = recent_means(recent)
+    return (f"td {r['td']:.4f}  mi {r['mi']:.3f}  adv_ce {r['adv_ce']:.3f}  "
+            f"adv_acc {r['adv_acc']:.2f}")
+
+
+def _scalars(recent: list[dict]) -> dict:
+    r = recent_means(recent)
+    return {"loss/td": r["td"], "loss/adversary_ce": r["adv_ce"], "train/mi_jsd": r["mi"],
+            "train/adversary_accuracy": r["adv_acc"]}

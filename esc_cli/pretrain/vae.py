@@ -9,31 +9,18 @@ partial directory every ``checkpoint_every`` steps; ``resume`` continues from it
 
 from __future__ import annotations
 
-import os
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
 from esc_cli.base.artifacts import Artifact, ArtifactWriter, EscError, damaged, open_artifact
-from esc_cli.base.console import progress
-from esc_cli.base.data import (
-    OBS_SHAPE,
-    LoaderState,
-    RandomBatches,
-    iter_batches,
-    open_dataset,
-    split,
-)
-from esc_cli.base.tblog import ScalarLog
-from esc_cli.pretrain.networks import CATEGORIES, CHANNELS, VAE, torch_threads
-
-MODEL_FILE = "model.safetensors"
-CHECKPOINT = "checkpoint.pt"
-LOG_EVERY = 50  # steps between TensorBoard points of the training stages
+from esc_cli.base.data import OBS_SHAPE, RandomBatches, iter_batches, open_dataset, split
+from esc_cli.base.device import resolve_device, torch_threads
+from esc_cli.base.stage import MODEL_FILE, Stage, check_runtime, restore_steps, train_steps
+from esc_cli.pretrain.networks import CATEGORIES, CHANNELS, VAE
 
 
 @dataclass(frozen=True)
@@ -64,24 +51,6 @@ class VAEConfig:
 
 
 # -- shared by the training stages ------------------------------------------------------------
-def resolve_device(device: str) -> torch.device:
-    if device == "cpu":
-        return torch.device("cpu")
-    if device.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise EscError(f"--device {device}: no CUDA device here; use --device cpu")
-        return torch.device(device)
-    raise EscError(f"--device {device}: must be cpu or cuda")
-
-
-def check_runtime(checkpoint_every: int, threads: int) -> None:
-    """Validate the options that do not change the result."""
-    if checkpoint_every < 1:
-        raise EscError(f"--checkpoint-every {checkpoint_every}: must be at least 1")
-    if threads < 0:
-        raise EscError(f"--threads {threads}: must be 0 (torch's default) or more")
-
-
 def dataset_layout(dataset: Artifact, holdout: float) -> tuple[int, int, list, list]:
     """(domains M, samples per domain S, train ranges, held-out ranges), checked."""
     shapes = dataset.manifest.get("shapes", {})
@@ -106,42 +75,6 @@ def eval_ranges(heldout: list, per_domain: int) -> list:
 def read_ranges(group, ranges: list, fields: tuple[str, ...]) -> dict:
     parts = [next(iter_batches(group, b - a, a, b, fields)) for a, b in ranges]
     return {k: np.concatenate([p[k] for p in parts]) for k in fields}
-
-
-def save_checkpoint(path: Path, payload: dict) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-
-
-def rng_state(device: torch.device) -> dict:
-    state = {"torch": torch.get_rng_state()}
-    if device.type == "cuda":
-        state["cuda"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def set_rng_state(state: dict, device: torch.device) -> None:
-    torch.set_rng_state(state["torch"])
-    if device.type == "cuda" and "cuda" in state:
-        torch.cuda.set_rng_state(state["cuda"], device)
-
-
-def to_tensor(batch: dict, device: torch.device) -> dict:
-    return {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in batch.items()}
-
-
-class Rate:
-    """Samples per second since the previous call (for the TensorBoard curves)."""
-
-    def __init__(self, step: int, per_step: int):
-        self.step, self.per_step, self.time = step, per_step, time.perf_counter()
-
-    def __call__(self, step: int) -> float | None:
-        now = time.perf_counter()
-        seconds, steps = now - self.time, step - self.step
-        self.step, self.time = step, now
-        return steps * self.per_step / seconds if seconds > 0 and steps > 0 else None
 
 
 # -- loading -------------------------------------------------------------------------------
@@ -169,6 +102,21 @@ def load_vae(vae_artifact: Artifact | str | Path, device: str = "cpu") -> VAE:
     _, model = load_trained(vae_artifact, "vae", lambda config: VAE(
         latent_dim=int(config["latent_dim"]), hidden=int(config["hidden"])))
     return model.to(device).eval()
+
+
+def check_vae_fits(vae: Artifact, dataset: Artifact) -> None:
+    """Refuse a vae trained on another observation layout than this dataset's."""
+    config = vae.config
+    obs_shape = tuple(dataset.manifest.get("shapes", {}).get("obs", [None])[1:])
+    if tuple(config.get("obs_shape", ())) != obs_shape or obs_shape != OBS_SHAPE:
+        raise EscError(f"{vae.path}: this vae was trained on views of shape "
+                       f"{config.get('obs_shape')}, the dataset holds {list(obs_shape)}; "
+                       "train a vae on this dataset")
+    if list(config.get("categories", ())) != list(CATEGORIES):
+        raise EscError(f"{vae.path}: this vae one-hot encodes {config.get('categories')} "
+                       f"categories per channel, this esc uses {list(CATEGORIES)}; retrain it")
+    if "latent_dim" not in config or "hidden" not in config:
+        raise EscError(f"{vae.path}: the vae manifest lacks latent_dim/hidden; it is damaged")
 
 
 # -- evaluation ------------------------------------------------------------------------------
@@ -223,75 +171,52 @@ def _train_vae(config: VAEConfig, dataset: Path | str, out: Path | None, device:
     writer = ArtifactWriter("vae", full_config, inputs={"dataset": ds}, out=out, force=force,
                             runtime={"device": str(dev), "checkpoint_every": checkpoint_every,
                                      "tensorboard": tensorboard})
-    existing = writer.existing()
-    if existing is not None:
+    if (existing := writer.existing()) is not None:
         return existing, True
     loader = RandomBatches(group, train_ranges, config.batch_size, ("obs",), seed=config.seed)
-    can_resume = resume and writer.resumable() and not force
-    partial = writer.begin()
-    checkpoint = partial / CHECKPOINT
+    stage = Stage(writer, "train-vae", config.steps, quiet=quiet, tensorboard=tensorboard)
+    saved = stage.begin(resume, map_location=dev)
 
     torch.manual_seed(config.seed)
     model = VAE(config.latent_dim, config.hidden).to(dev)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
-    step = 0
-    if can_resume and checkpoint.is_file():
-        saved = torch.load(checkpoint, map_location=dev, weights_only=False)
+    if saved is not None:
         model.load_state_dict(saved["model"])
         optimizer.load_state_dict(saved["optimizer"])
-        step = saved["step"]
-        loader.state = LoaderState(**saved["loader"])
-        set_rng_state(saved["rng"], dev)
-    resumed_from = step
+    step = restore_steps(saved, loader, dev)
 
-    losses: list[float] = []
-    t0 = time.perf_counter()
-    log = ScalarLog(partial, tensorboard, resume_step=step)
-    with log, progress(quiet) as bar:
-        task = bar.add_task("train-vae", total=config.steps, completed=step,
-                            status=f"resumed at step {step}" if step else "")
-        batches = iter(loader)
-        rate = Rate(step, config.batch_size)
-        while step < config.steps:
-            obs = to_tensor(next(batches), dev)["obs"]  # (B,7,7,3) uint8
-            loss, parts = model.loss(obs, beta=config.beta)
-            optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
-            step += 1
-            losses.append(loss.item())
-            if step % 25 == 0 or step == config.steps:
-                bar.update(task, completed=step, status=(
-                    f"-elbo {np.mean(losses[-25:]):.2f}  nll {parts['nll']:.2f}  "
-                    f"kl {parts['kl']:.2f}"))
-            if step % LOG_EVERY == 0 or step == config.steps:
-                log.scalars(step, {"loss/neg_elbo": np.mean(losses[-LOG_EVERY:]),
-                                   "loss/recon_nll": parts["nll"], "loss/kl": parts["kl"],
-                                   "train/samples_per_s": rate(step)})
-            if step % checkpoint_every == 0 and step < config.steps:
-                save_checkpoint(checkpoint, {
-                    "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                    "step": step, "loader": asdict(loader.state), "rng": rng_state(dev)})
-        batches.close()
-        seconds = time.perf_counter() - t0
+    def one_step(batch: dict) -> dict:
+        loss, parts = model.loss(batch["obs"], beta=config.beta)  # (B,7,7,3) uint8 views
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        return {"loss": loss.item(), **parts}
+
+    with stage.running(step):
+        history, loop = train_steps(
+            stage, loader, step, dev, one_step, checkpoint_every=checkpoint_every,
+            state=lambda: {"model": model.state_dict(), "optimizer": optimizer.state_dict()},
+            status=_status, scalars=_scalars)
         held = read_ranges(group, eval_ranges(heldout, config.eval_per_domain), ("obs",))["obs"]
         metrics = evaluate(model, held, dev, seed=config.seed)
-        log.scalars(step, {f"heldout/{k}": v for k, v in metrics.items()})
-    trained = (step - resumed_from) * config.batch_size
+        stage.log.scalars(loop["steps"], {f"heldout/{k}": v for k, v in metrics.items()})
+    losses = [h["loss"] for h in history[-100:]]
     writer.metrics = {
         **{k: round(v, 5) for k, v in metrics.items()},
-        "train_loss_last": round(float(np.mean(losses[-100:])), 5) if losses else None,
+        "train_loss_last": round(float(np.mean(losses)), 5) if losses else None,
         "heldout_samples": len(held),
-        "steps": step,
-        "steps_resumed_from": resumed_from,
-        "seconds": round(seconds, 3),
-        "samples_per_s": round(trained / seconds, 1) if seconds > 0 else None,
-        "loader_rows_read": loader.rows_read,
+        **loop,
     }
-    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    save_file(state, str(partial / MODEL_FILE))
-    writer.shapes = {k: list(v.shape) for k, v in state.items()}
-    writer.dtypes = {k: str(v.dtype).removeprefix("torch.") for k, v in state.items()}
-    checkpoint.unlink(missing_ok=True)
-    return writer.commit(), False
+    stage.save_weights(model.state_dict())
+    return stage.commit(), False
 
+
+def _status(recent: list[dict]) -> str:
+    """The progress bar: -ELBO over the last steps, the last step's NLL and KL."""
+    return (f"-elbo {np.mean([h['loss'] for h in recent]):.2f}  nll {recent[-1]['nll']:.2f}  "
+            f"kl {recent[-1]['kl']:.2f}")
+
+
+def _scalars(recent: list[dict]) -> dict:
+    return {"loss/neg_elbo": np.mean([h["loss"] for h in recent]),
+            "loss/recon_nll": recent[-1]["nll"], "loss/kl": recent[-1]["kl"]}
