@@ -12,8 +12,10 @@ from scipy import stats as stats_module
 from typer.testing import CliRunner
 
 from esc_cli.analysis import report as stage
-from esc_cli.analysis import stats
-from esc_cli.base.artifacts import ArtifactWriter, open_artifact
+from esc_cli.analysis import runcurves, stats
+from esc_cli.analysis.runlabels import run_label
+from esc_cli.base.artifacts import open_artifact
+from esc_cli.base.writer import ArtifactWriter
 from esc_cli.cli import app
 
 runner = CliRunner()
@@ -21,11 +23,12 @@ STEPS = [10_000, 20_000, 30_000, 40_000]
 
 
 def make_run(root, method, curves, task="put-near", first_seed=0, steps=STEPS, name=None,
-             extra_config=None):
+             extra_config=None, runtime=None):
     """A run artifact with a synthetic curves.csv: curves[i] is seed first_seed+i's curve."""
     config = {"method": method, "task": task, "text_dim": 384, "seed": first_seed,
               "seeds": len(curves), **(extra_config or {})}
-    writer = ArtifactWriter("run", config, out=root / (name or f"{method}-{first_seed}"))
+    writer = ArtifactWriter("run", config, out=root / (name or f"{method}-{first_seed}"),
+                            runtime=runtime or {})
     partial = writer.begin()
     with (partial / "curves.csv").open("w", newline="") as file:
         out = csv.writer(file)
@@ -124,7 +127,7 @@ def test_performance_profile_and_binomial_se_by_hand():
 
 
 def test_summary_numbers_and_comparison_rule():
-    curves = stage.MethodCurves(
+    curves = runcurves.MethodCurves(
         "dqn-embodied", [], np.arange(4), np.array(STEPS),
         np.array([[0.0, 0.5, 0.5, 1.0], [0.0, 0.5, 1.0, 1.0], [0.0, 0.0, 0.5, 1.0],
                   [0.0, 0.5, 0.5, 0.5]]),
@@ -164,14 +167,14 @@ def test_the_auc_rule_and_issue_23s_goal_by_hand():
     assert stage.compare(ours, dqn, above, 10) == "not distinguishable"  # final: overlap
     assert stage.compare(ours, dqn, even, 10, of="auc_") == "not distinguishable"
     assert stage.compare(dqn, ours, {"ci_low": 0.1, "ci_high": 0.4}, 10, of="auc_") == "behind"
-    # AUC ahead, final not behind, dqn's final reached by half of dqn's 150k steps
-    assert pays_off("ahead", "not distinguishable", 70_000, 150_000)
-    assert pays_off("ahead", "ahead", 75_000, 150_000)  # exactly half counts
-    assert not pays_off("ahead", "ahead", 80_000, 150_000)  # too slow
-    assert not pays_off("ahead", "behind", 10_000, 150_000)  # ends behind
-    assert not pays_off("not distinguishable", "ahead", 10_000, 150_000)  # AUC not ahead
-    assert not pays_off("ahead", "ahead", None, 150_000)  # never reaches dqn's final
-    assert not pays_off("too few seeds", "too few seeds", 10_000, 150_000)
+    # AUC ahead, final not behind, dqn's final reached by half of dqn's steps with P >= 0.9
+    assert pays_off("ahead", "not distinguishable", 0.95)
+    assert pays_off("ahead", "ahead", 0.9)  # exactly 0.9 counts
+    assert not pays_off("ahead", "ahead", 0.54)  # reaches in half the resamples only
+    assert not pays_off("ahead", "behind", 1.0)  # ends behind
+    assert not pays_off("not distinguishable", "ahead", 1.0)  # AUC not ahead
+    assert not pays_off("ahead", "ahead", None)  # no dqn to reach
+    assert not pays_off("too few seeds", "too few seeds", 1.0)
 
 
 # -- the report --------------------------------------------------------------------------
@@ -270,7 +273,7 @@ def test_runs_of_one_method_on_disjoint_seeds_are_pooled(tmp_path):
     assert s["seeds"] == 4 and s["final_success"] == 0.5 and s["auc"] == 0.3125
     assert s["runs"] == sorted([first.id, second.id])
     assert sorted(open_artifact(out).inputs) == ["run:dqn:0", "run:dqn:1"]
-    _, methods = stage.load_runs([second.path, first.path])  # pooled in seed order
+    _, methods = runcurves.load_runs([second.path, first.path])  # pooled in seed order
     assert methods["dqn"].seeds.tolist() == [0, 1, 2, 3]
     assert methods["dqn"].success[:, 1].tolist() == [0.5, 0.5, 0, 0]
 
@@ -294,7 +297,7 @@ def test_ablation_runs_are_their_own_group_compared_with_algorithm_2(tmp_path, r
     verdicts = stage.comparisons(summary)
     assert verdicts["dqn-embodied[v_input=psi]"] == "ahead"
     assert verdicts["dqn-embodied[q_target_mix=0.5]"] == "behind"
-    assert stage.run_label({"method": "dqn", "hyper": {"gamma": 0.9}}) == "dqn"
+    assert run_label({"method": "dqn", "hyper": {"gamma": 0.9}}) == "dqn"
 
 
 def test_the_papers_claims_are_judged_by_evals_rule(tmp_path):
@@ -497,3 +500,49 @@ def test_runs_scored_by_different_eval_policies_are_refused(tmp_path, runs):
     assert result.exit_code == 0, result.output
     assert json.loads((out / "summary.json").read_text())["eval_epsilon"] == 0.05
     assert "epsilon = 0.05 (--eval-epsilon)" in (out / "summary.md").read_text()
+
+
+XEON = {"cpu": "Intel(R) Xeon(R) Platinum 8370C CPU @ 2.80GHz", "cpu_capability": "AVX512"}
+EPYC = {"cpu": "AMD EPYC 7763 64-Core Processor", "cpu_capability": "AVX2"}
+
+
+def forget_cpu(run):
+    """The run as one kept before runtime recorded the machine (runtime is not in the id)."""
+    manifest = json.loads((run.path / "manifest.json").read_text())
+    for key in ("cpu", "cpu_capability", "torch"):
+        manifest["runtime"].pop(key, None)
+    (run.path / "manifest.json").write_text(json.dumps(manifest))
+    return open_artifact(run.path, kind="run")
+
+
+def test_eval_warns_once_when_the_runs_came_from_different_cpus(tmp_path):
+    root = tmp_path / "runs"
+    ours = make_run(root, "dqn-embodied", [[0, 0.5, 1, 1]] * 2, runtime=XEON)
+    dqn = make_run(root, "dqn", [[0, 0, 0.5, 0.5]] * 2, runtime=EPYC)
+    old = forget_cpu(make_run(root, "random", [[0, 0, 0, 0]] * 2))
+    out = tmp_path / "r"
+    result = invoke_eval("--runs", ours.path, dqn.path, old.path, "--out", out)
+    assert result.exit_code == 0, result.output
+    warnings = [line for line in result.output.splitlines() if "warning:" in line]
+    assert len(warnings) == 1 and "different kinds of CPU" in warnings[0]
+    assert "AMD EPYC 7763 64-Core Processor (AVX2)" in warnings[0] and "AVX512" in warnings[0]
+    cpus = ["AMD EPYC 7763 64-Core Processor (AVX2)",
+            "Intel(R) Xeon(R) Platinum 8370C CPU @ 2.80GHz (AVX512)", "unknown"]
+    assert json.loads((out / "summary.json").read_text())["cpus"] == cpus
+    assert open_artifact(out).metrics["cpus"] == cpus
+    json_out = invoke_eval("--runs", ours.path, dqn.path, old.path, "--out", out, "--json")
+    assert json_out.exit_code == 0 and "warning:" in json_out.stderr
+    assert json.loads(json_out.stdout)["metrics"]["cpus"] == cpus
+
+
+def test_eval_does_not_warn_on_one_cpu_or_runs_that_do_not_say(tmp_path):
+    root = tmp_path / "runs"
+    ours = make_run(root, "dqn-embodied", [[0, 0.5, 1, 1]] * 2, runtime=EPYC)
+    dqn = make_run(root, "dqn", [[0, 0, 0.5, 0.5]] * 2, runtime=EPYC)
+    old = forget_cpu(make_run(root, "er", [[0, 0, 0, 0]] * 2, runtime=XEON))
+    result = invoke_eval("--runs", ours.path, dqn.path, old.path, "--out", tmp_path / "r")
+    assert result.exit_code == 0, result.output
+    assert "warning:" not in result.output
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["cpus"] == ["AMD EPYC 7763 64-Core Processor (AVX2)", "unknown"]
+    assert not runcurves.mixed_cpus(summary["cpus"])

@@ -258,7 +258,9 @@ def test_kept_runs_are_read_back_without_the_full_runs(tiny_set, tmp_path, refer
     reached = [s for s, v in sorted(by_step.items())
                if sum(v) / len(v) >= arms["dqn"]["final_success"]]
     assert arms["dqn-embodied"]["steps_to_dqn_final"] == (reached[0] if reached else None)
+    assert 0.0 <= arms["dqn-embodied"]["p_reach"] <= 1.0 and "p_reach" not in arms["dqn"]
     assert "AUC vs dqn" in (tmp_path / "kept" / "study.md").read_text()
+    assert "P(reach)" in (tmp_path / "kept" / "study.md").read_text()
     summary = json.loads((tmp_path / "kept" / "put-near" / "summary.json").read_text())
     assert set(summary["methods"]) == {"dqn", "dqn-embodied"}
     assert (tmp_path / "kept" / "study.png").is_file()

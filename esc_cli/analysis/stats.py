@@ -121,3 +121,27 @@ def binomial_se(success: np.ndarray, episodes: int) -> float:
     evaluation of K episodes: the noise inside each curve point."""
     p = np.asarray(success, np.float64)
     return float(np.sqrt(p * (1 - p) / episodes).mean())
+
+
+REACH_P = 0.9  # P(reach) at which "reaches the baseline's final in half its steps" counts
+TIE = 1e-9  # a resampled mean this close to the target reaches it (means of k / episodes)
+
+
+def p_reach(arm: np.ndarray, base: np.ndarray, steps: np.ndarray, samples: int,
+            rng: np.random.Generator, by: float | None = None) -> float:
+    """P(reach): over bootstrap resamples of both methods' seeds (each drawn with replacement,
+    independently), the share in which the arm's mean curve reaches the base's mean final
+    success at some evaluation step <= ``by`` (default: half the last step).
+
+    ``arm`` (n, E) and ``base`` (m, E) are per-seed success curves at ``steps`` (E,)."""
+    arm, base = np.asarray(arm, np.float64), np.asarray(base, np.float64)
+    steps = np.asarray(steps)
+    by = steps[-1] / 2 if by is None else by
+    early = steps <= by
+    if not early.any():
+        return 0.0
+    pick_arm = rng.integers(0, len(arm), (samples, len(arm)))
+    pick_base = rng.integers(0, len(base), (samples, len(base)))
+    curves = arm[:, early][pick_arm].mean(axis=1)  # (samples, E_early)
+    target = base[:, -1][pick_base].mean(axis=1)  # (samples,)
+    return float((curves >= target[:, None] - TIE).any(axis=1).mean())

@@ -3,6 +3,7 @@ baseline, against the uniform policy, and whether a task is "on the floor"."""
 
 from __future__ import annotations
 
+from esc_cli.analysis.stats import REACH_P
 from esc_cli.methods.registry import BASELINE, RANDOM
 from esc_cli.methods.registry import PAPER_METHOD as METHOD
 
@@ -27,12 +28,12 @@ def compare(method: dict, baseline: dict, improvement: dict, min_seeds: int,
     return "not distinguishable"
 
 
-def pays_off(auc_vs_dqn: str, vs_dqn: str, steps_to_dqn_final: int | None,
-             dqn_final_step: int) -> bool:
-    """Issue 23's goal for a variant against dqn: AUC ahead, final success not behind, and
-    dqn's final mean success reached in at most half of dqn's steps."""
+def pays_off(auc_vs_dqn: str, vs_dqn: str, p_reach: float | None) -> bool:
+    """A reuse pays off against dqn: AUC ahead, final success not behind, and dqn's final
+    mean success reached by half of dqn's steps in at least REACH_P of the seed resamples
+    (:func:`esc_cli.analysis.stats.p_reach`)."""
     return (auc_vs_dqn == "ahead" and vs_dqn in ("ahead", "not distinguishable")
-            and steps_to_dqn_final is not None and 2 * steps_to_dqn_final <= dqn_final_step)
+            and p_reach is not None and p_reach >= REACH_P)
 
 
 def on_the_floor(summaries: dict) -> bool | None:

@@ -104,8 +104,12 @@ def _arm(cell, label: str, summary: dict, methods: dict, config: EvalConfig) -> 
         # the first evaluation where the arm's mean success reaches dqn's final mean
         arm["steps_to_dqn_final"] = steps_to_threshold(
             methods[label].steps, methods[label].success.mean(axis=0), dqn["final_success"])
-        arm["pays_off"] = pays_off(arm["auc_vs_dqn"], arm["vs_dqn"],
-                                   arm["steps_to_dqn_final"], dqn["final_step"])
+        # the same over seed resamples of both arms: P(reach by half of dqn's steps)
+        arm["p_reach"] = stats.p_reach(methods[label].success, methods[BASELINE].success,
+                                       methods[label].steps, config.bootstrap_samples,
+                                       method_rng(config.seed, f"{label}>{BASELINE}:reach"),
+                                       by=dqn["final_step"] / 2)
+        arm["pays_off"] = pays_off(arm["auc_vs_dqn"], arm["vs_dqn"], arm["p_reach"])
     if "vs_random" in s:
         arm["vs_random"] = s["vs_random"]
         arm["vs_random_prob_improvement"] = s["vs_random_prob_improvement"]
@@ -197,9 +201,10 @@ def study_markdown(result: dict) -> str:
              "eval's verdict rule on P(arm > dqn) and the final-success intervals (each task's "
              "report says it in full), *AUC vs dqn* the same rule on each seed's AUC; *vs "
              "random* the same against the uniform policy. *Reaches dqn's final* is the first "
-             "evaluation step where the arm's mean success is at least dqn's final mean; "
-             "*pays off* (issue 23's goal): AUC ahead of dqn, final success not behind, and "
-             "dqn's final reached in at most half of dqn's steps.", ""]
+             "evaluation step where the arm's mean success is at least dqn's final mean, and "
+             "P(reach) the share of bootstrap resamples of both arms' seeds in which that "
+             "happens by half of dqn's steps; *pays off*: AUC ahead of dqn, final success not "
+             f"behind, and P(reach) >= {stats.REACH_P:g}.", ""]
     for task, entry in result["tasks"].items():
         lines += [f"## {task}", ""]
         if not entry["arms"]:
@@ -207,9 +212,9 @@ def study_markdown(result: dict) -> str:
             continue
         lines += [f"Report: `{entry['report']}`.", "",
                   f"| arm | label | seeds | final success | {pct}% CI | IQM | {pct}% CI | AUC "
-                  f"| {pct}% CI | vs dqn | AUC vs dqn | reaches dqn's final | pays off "
+                  f"| {pct}% CI | vs dqn | AUC vs dqn | reaches dqn's final | P(reach) | pays off "
                   "| vs random |",
-                  "|---|---|---:|---:|---|---:|---|---:|---|---|---|---:|---|---|"]
+                  "|---|---|---:|---:|---|---:|---|---:|---|---|---|---:|---:|---|---|"]
         for arm, a in entry["arms"].items():
             lines.append(
                 f"| {arm} | {shown(a['label'])} | {a['seeds']} | {a['final_success']:.3f} "
@@ -217,7 +222,7 @@ def study_markdown(result: dict) -> str:
                 f"| {_interval(a['iqm_ci_low'], a['iqm_ci_high'])} | {a['auc']:.3f} "
                 f"| {_interval(a['auc_ci_low'], a['auc_ci_high'])} "
                 f"| {a.get('vs_dqn', '-')} | {a.get('auc_vs_dqn', '-')} "
-                f"| {_steps(a.get('steps_to_dqn_final', '-'))} "
+                f"| {_steps(a.get('steps_to_dqn_final', '-'))} | {_prob(a.get('p_reach'))} "
                 f"| {_yes_no(a.get('pays_off'))} | {a.get('vs_random', '-')} |")
         lines += _controls_markdown(entry["arms"])
         if entry["missing"]:
@@ -227,6 +232,10 @@ def study_markdown(result: dict) -> str:
             lines += ["", "The paper's four claims on this task:", "", *claims]
         lines.append("")
     return "\n".join(lines)
+
+
+def _prob(p) -> str:
+    return "-" if p is None else f"{p:.2f}"
 
 
 def _controls_markdown(arms: dict) -> list[str]:
