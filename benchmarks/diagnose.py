@@ -32,7 +32,7 @@ from esc_cli.pretrain.sf import load_sf
 BUDGET_S = 180.0
 
 
-def loop_sweep(replay: dg.Replay, q: np.ndarray, gamma: float) -> np.ndarray:
+def loop_sweep(replay: dg.FixedReplay, q: np.ndarray, gamma: float) -> np.ndarray:
     """One sweep of tabular Q-learning's fixed-point update, one transition at a time."""
     sums = np.zeros_like(q)
     counts = np.zeros_like(q)

@@ -11,9 +11,10 @@ import typer
 from rich.markup import escape
 
 from esc_cli.base import stopping
-from esc_cli.base.artifacts import EscError, abandon_open_writers
+from esc_cli.base.artifacts import EscError
 from esc_cli.base.console import console
 from esc_cli.base.verify import verify_inputs
+from esc_cli.base.writer import abandon_open_writers
 
 Out = Annotated[
     Path | None,

@@ -39,6 +39,7 @@ import torch
 from safetensors.torch import load_file
 
 from esc_cli.base.device import torch_threads
+from esc_cli.base.seeding import EXAMPLE_EXPLORE, EXAMPLE_RESET, seed_rng
 from esc_cli.downstream.evaluation import env_seed
 from esc_cli.envs import TaskEnv
 
@@ -91,12 +92,12 @@ def evaluate_views(runner, obs: np.ndarray, texts: list[str]) -> dict[str, np.nd
 def play(runner, episodes: int, seed: int) -> list[dict]:
     """Every seed's episodes, side by side; per seed its per-view arrays and successes."""
     n = len(runner.seeds)
-    rngs = [np.random.default_rng([s, 10, seed]) for s in runner.seeds]  # exploration coins
+    rngs = [seed_rng(s, EXAMPLE_EXPLORE, seed) for s in runner.seeds]  # exploration coins
     cols = ("phi", "max_q", "return_to_go", "v_differs", "taken", "all_pairs")
     per_seed = [{c: [] for c in cols} | {"success": []} for _ in range(n)]
     for j in range(episodes):
         envs = [TaskEnv(runner.spec) for _ in range(n)]
-        first = [env.reset(seed=env_seed(s, 9, seed, j))
+        first = [env.reset(seed=env_seed(s, EXAMPLE_RESET, seed, j))
                  for env, s in zip(envs, runner.seeds, strict=True)]
         obs = np.stack([view for view, _ in first])  # (N, 7, 7, 3)
         texts = [text for _, text in first]

@@ -3,20 +3,22 @@
 from __future__ import annotations
 
 import json
+import platform
 import shutil
 from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
 
+from esc_cli.base import machine
 from esc_cli.base.artifacts import (
     SCHEMAS,
-    ArtifactWriter,
     EscError,
     artifact_id,
     default_out,
     open_artifact,
 )
+from esc_cli.base.writer import ArtifactWriter
 from esc_cli.cli import app
 
 
@@ -41,6 +43,35 @@ def test_runtime_options_do_not_change_the_id(tmp_path):
     a = ArtifactWriter("dataset", {"x": 1}, out=tmp_path / "a", runtime={"workers": 1})
     b = ArtifactWriter("dataset", {"x": 1}, out=tmp_path / "b", runtime={"workers": 2})
     assert a.id == b.id
+
+
+def test_runtime_records_the_machine_beside_the_stages_keys(tmp_path):
+    import torch
+
+    writer = ArtifactWriter("dataset", {"x": 1}, out=tmp_path / "a", runtime={"workers": 3})
+    writer.begin()
+    runtime = writer.commit().manifest["runtime"]
+    assert runtime["workers"] == 3
+    assert runtime["cpu"] == machine.cpu_model() and runtime["cpu"]
+    assert runtime["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert runtime["torch"] == torch.__version__
+    # another machine's record is another runtime, the same id
+    elsewhere = ArtifactWriter("dataset", {"x": 1}, out=tmp_path / "b",
+                               runtime={"cpu": "Other CPU", "cpu_capability": "DEFAULT"})
+    assert elsewhere.id == writer.id
+    assert machine.cpu_of(elsewhere.manifest()) == "Other CPU (DEFAULT)"
+    assert machine.cpu_of({"runtime": {"workers": 1}}) == machine.UNKNOWN
+    assert machine.cpu_of({}) == machine.UNKNOWN
+
+
+def test_cpu_model_reads_cpuinfo_and_falls_back_to_the_platform(tmp_path):
+    info = tmp_path / "cpuinfo"
+    info.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\n"
+                    "model name\t: AMD EPYC  7763 64-Core Processor\nflags\t: avx2\n")
+    assert machine.cpu_model(info) == "AMD EPYC 7763 64-Core Processor"
+    info.write_text("processor\t: 0\nCPU part\t: 0xd0c\n")  # an ARM cpuinfo: no model name
+    assert machine.cpu_model(info) == (platform.processor() or platform.machine() or "unknown")
+    assert machine.cpu_model(tmp_path / "absent") == machine.cpu_model(info)
 
 
 def test_commit_writes_manifest_and_renames_into_place(tmp_path):

@@ -14,8 +14,9 @@ from typer.testing import CliRunner
 
 from esc_cli.analysis import diagnose as dg
 from esc_cli.analysis import offline
-from esc_cli.base.artifacts import ArtifactWriter, open_artifact
+from esc_cli.base.artifacts import open_artifact
 from esc_cli.base.device import torch_threads
+from esc_cli.base.writer import ArtifactWriter
 from esc_cli.cli import app
 from esc_cli.envs import resolve_task
 from esc_cli.pretrain.embodied_set import SET_FILE
@@ -136,7 +137,7 @@ def test_one_prototype_explains_no_value(tiny_set, tmp_path):
 
 
 # -- the tabular pieces by hand --------------------------------------------------------------
-def chain_replay() -> offline.Replay:
+def chain_replay() -> offline.FixedReplay:
     """States 0 -> 1 -> 2: from 0, action 2 reaches 1 (r 0); from 1, action 3 ends (r 1);
     every other action stays put with r 0."""
     s = np.array([0, 0, 1, 1])
@@ -144,7 +145,7 @@ def chain_replay() -> offline.Replay:
     r = np.array([0.0, 0.0, 1.0, 0.0])
     s2 = np.array([1, 0, 2, 1])
     term = np.array([0.0, 0.0, 1.0, 0.0])
-    return offline.Replay(s, a, r, s2, term, state_view=np.arange(3), state_index={},
+    return offline.FixedReplay(s, a, r, s2, term, state_view=np.arange(3), state_index={},
                      views=ViewTable(), episodes=1, successes=1)
 
 

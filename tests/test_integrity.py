@@ -14,8 +14,9 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from esc_cli.base.artifacts import ArtifactWriter, file_hash, open_artifact
+from esc_cli.base.artifacts import file_hash, open_artifact
 from esc_cli.base.verify import verify
+from esc_cli.base.writer import ArtifactWriter
 from esc_cli.cli import app
 
 CHAIN = ("dataset", "vae", "sf", "set")

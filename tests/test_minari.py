@@ -19,7 +19,8 @@ import zarr
 from minari.data_collector import EpisodeBuffer
 from typer.testing import CliRunner
 
-from esc_cli.base.artifacts import ArtifactWriter, open_artifact
+from esc_cli.base.artifacts import open_artifact
+from esc_cli.base.writer import ArtifactWriter
 from esc_cli.cli import app
 from esc_cli.interop.minari_io import using_root
 from esc_cli.pretrain.collect import ARRAYS, CollectConfig, collect, create_store

@@ -17,9 +17,10 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from esc_cli.base.artifacts import ArtifactWriter, EscError
+from esc_cli.base.artifacts import EscError
 from esc_cli.base.verify import verify_one
 from esc_cli.base.writelock import LOCK_NAME, holder
+from esc_cli.base.writer import ArtifactWriter
 from esc_cli.cli import app
 from esc_cli.runners.studyfile import load_study
 
@@ -33,7 +34,8 @@ def hold(out: Path, mark_id: str | None = None, cwd: Path | None = None) -> subp
     script = textwrap.dedent(f"""
         import json, sys, time
         from pathlib import Path
-        from esc_cli.base.artifacts import ArtifactWriter, PARTIAL_MARK
+        from esc_cli.base.artifacts import PARTIAL_MARK
+        from esc_cli.base.writer import ArtifactWriter
         from esc_cli.base import writelock
         out, mark_id = Path({str(out)!r}), {mark_id!r}
         if mark_id is None:

@@ -1,6 +1,6 @@
 """Offline learning on one fixed replay, for `esc diagnose`: the task's own transitions under a
 uniform random policy, tabular Q-iteration and offline Algorithm 2 over them (with exactly
-finetune's targets, :mod:`esc_cli.downstream.agents`), tabular shaping by a potential over the
+finetune's targets, :mod:`esc_cli.methods.dqn_embodied`), tabular shaping by a potential over the
 set's groups, and greedy success of a table on fresh episodes.
 
 A *state* is the view with its text; on the built-in tasks the text is read from the view,
@@ -14,11 +14,21 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from esc_cli.downstream import tables
-from esc_cli.downstream.agents import dqn_target, embodied_q_target, embodied_v_target, shaping_term
-from esc_cli.downstream.tables import ViewTable
+from esc_cli.base.seeding import (
+    OFFLINE,
+    OFFLINE_BEHAVIOUR,
+    OFFLINE_GREEDY,
+    OFFLINE_GREEDY_RESET,
+    OFFLINE_RESET,
+    seed_rng,
+    stream_seed,
+)
 from esc_cli.envs import TaskEnv, TaskSpec
+from esc_cli.methods.dqn import dqn_target
+from esc_cli.methods.dqn_embodied import embodied_q_target, embodied_v_target, shaping_term
 from esc_cli.pretrain.domains import N_ACTIONS
+from esc_cli.rl import replay as replay_buffers
+from esc_cli.rl.tables import ViewTable
 
 # shaping from the set (a variant of ours), offline: tabular Q-iteration from zero for a few
 # sweeps, plain or shaped by a potential (the set's V_proj, or the oracle's), then greedy
@@ -27,17 +37,9 @@ from esc_cli.pretrain.domains import N_ACTIONS
 SHAPING_SWEEPS = (5, 20)
 
 
-def seed_rng(seed: int, stream: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([seed, 91, stream]))
-
-
-def episode_seed(seed: int, stream: int, episode: int) -> int:
-    return int(np.random.SeedSequence([seed, 91, stream, episode]).generate_state(1)[0])
-
-
 # -- the fixed replay ------------------------------------------------------------------------
 @dataclass
-class Replay:
+class FixedReplay:
     """The random-policy transitions as state ids, with the tables behind them."""
 
     state: np.ndarray  # (T,) int64: x's state
@@ -62,15 +64,15 @@ class Replay:
 
 
 def collect_replay(spec: TaskSpec, episodes: int, seed: int, views: ViewTable,
-                   on_episode=None) -> Replay:
+                   on_episode=None) -> FixedReplay:
     """Uniform-random episodes of the task; each reset has a seed of its own."""
     env = TaskEnv(spec)
-    rng = seed_rng(seed, 1)
+    rng = seed_rng(seed, OFFLINE, OFFLINE_BEHAVIOUR)
     obs, next_obs, texts, next_texts = [], [], [], []
     actions, rewards, terminals, ends = [], [], [], []
     successes = 0
     for episode in range(episodes):
-        view, text = env.reset(seed=episode_seed(seed, 2, episode))
+        view, text = env.reset(seed=stream_seed(seed, OFFLINE, OFFLINE_RESET, episode))
         done = False
         while not done:
             action = int(rng.integers(N_ACTIONS))
@@ -96,7 +98,7 @@ def collect_replay(spec: TaskSpec, episodes: int, seed: int, views: ViewTable,
     inverse = inverse.reshape(-1)
     all_texts = texts + next_texts
     index = {(int(rows[i]), all_texts[i]): s for s, i in enumerate(first)}
-    return Replay(state=inverse[:t], action=np.array(actions, np.int64),
+    return FixedReplay(state=inverse[:t], action=np.array(actions, np.int64),
                   reward=np.array(rewards, np.float64), next_state=inverse[t:],
                   terminated=np.array(terminals, np.float64), state_view=rows[first],
                   state_index=index, views=views, episodes=episodes, successes=successes,
@@ -124,7 +126,7 @@ class Solved:
 class Tabular:
     """The replay as torch tensors, and the two tabular solvers on it."""
 
-    def __init__(self, replay: Replay, gamma: float, max_iterations: int, tol: float,
+    def __init__(self, replay: FixedReplay, gamma: float, max_iterations: int, tol: float,
                  q_max_iterations: int | None = None):
         self.s, self.a = torch.from_numpy(replay.state), torch.from_numpy(replay.action)
         self.r, self.term = torch.from_numpy(replay.reward), torch.from_numpy(replay.terminated)
@@ -213,10 +215,10 @@ def oracle_group_values(tab: Tabular, reference: Solved, groups: torch.Tensor,
 def returns_to_go(reward: np.ndarray, ended: np.ndarray, gamma: float) -> torch.Tensor:
     """(T,) each transition's discounted return to its episode's end, the replay in episode
     order: G_t = r_t + gamma (1 - ended_t) G_{t+1} (finetune's ``v_target=return`` target)."""
-    return torch.from_numpy(tables.returns_to_go(reward, gamma, ended))
+    return torch.from_numpy(replay_buffers.returns_to_go(reward, gamma, ended))
 
 
-def shaping_offline(spec: TaskSpec, tab: Tabular, replay: Replay, reference: Solved,
+def shaping_offline(spec: TaskSpec, tab: Tabular, replay: FixedReplay, reference: Solved,
                     embodied: Solved, groups: torch.Tensor, config) -> dict:
     """Greedy success after ``SHAPING_SWEEPS`` sweeps: unshaped, shaped by the set's V_proj
     (offline Algorithm 2's table), by each group's mean return-to-go of the random policy
@@ -258,7 +260,7 @@ def split_groups(groups: torch.Tensor, n_groups: int, tab: Tabular,
     return out.view_as(groups)
 
 
-def split_offline(spec: TaskSpec, tab: Tabular, replay: Replay, reference: Solved,
+def split_offline(spec: TaskSpec, tab: Tabular, replay: FixedReplay, reference: Solved,
                   values: torch.Tensor, embodied: Solved, groups: torch.Tensor,
                   n_groups: int, generator: torch.Generator, config) -> dict:
     """Splitting the set's prototypes where their V_proj targets disagree (a variant of
@@ -301,20 +303,20 @@ def explained_share(values: torch.Tensor, groups: torch.Tensor) -> float:
 
 
 # -- greedy evaluation -------------------------------------------------------------------
-def greedy_success(spec: TaskSpec, q: torch.Tensor, replay: Replay, episodes: int,
+def greedy_success(spec: TaskSpec, q: torch.Tensor, replay: FixedReplay, episodes: int,
                    seed: int) -> float:
     """Success rate of the greedy policy of a tabular ``q`` (S, 6) on ``episodes`` fresh
     episodes (their own reset seeds). A state the replay never saw has Q = 0 for every
     action; ties are broken uniformly at random from one seeded stream, the same for every
     policy, so two equal tables act alike."""
     env = TaskEnv(spec)
-    rng = seed_rng(seed, 3)
+    rng = seed_rng(seed, OFFLINE, OFFLINE_GREEDY)
     q = q.numpy()
     zeros = np.zeros(N_ACTIONS)
     index, view_rows = replay.state_index, replay.views.index
     successes = 0
     for episode in range(episodes):
-        view, text = env.reset(seed=episode_seed(seed, 4, episode))
+        view, text = env.reset(seed=stream_seed(seed, OFFLINE, OFFLINE_GREEDY_RESET, episode))
         done, success = False, False
         while not done:
             row = view_rows.get(view.tobytes())

@@ -1,19 +1,16 @@
 """The artifact store: one directory per artifact, a manifest beside the data.
 
 Every stage reads its inputs with :func:`open_artifact` and writes its output through an
-:class:`ArtifactWriter`. The writer fills a hidden *partial* sibling directory and renames
-it into place only when the stage finishes, so an interrupted stage never leaves anything
-that looks complete; ``manifest.json`` is the last file written and the mark of
-completeness. A partial directory remembers the id it belongs to, so a rerun of the same
-command can resume from it (collect's finished domains, a trainer's checkpoint).
+:class:`esc_cli.base.writer.ArtifactWriter`, which fills a hidden *partial* sibling
+directory and renames it into place only when the stage finishes, so an interrupted stage
+never leaves anything that looks complete; ``manifest.json`` is the last file written and
+the mark of completeness. This module holds what both sides share: ids, the manifest's
+file list, the checks on open and the lineage walk.
 
 Integrity: the manifest lists every data file with its size and blake2b hash (``files``),
 computed when the artifact is committed. :func:`open_artifact` checks that the listed files
 are there with their sizes and that the id still matches the config (cheap: no reading);
-:func:`esc_cli.base.verify.verify` re-hashes them (``esc verify``). A writer that has
-begun registers itself, so a user error raised mid-stage (a damaged input found while
-reading) removes its partial directory: nothing half-written stays behind
-(:func:`abandon_open_writers`).
+:func:`esc_cli.base.verify.verify` re-hashes them (``esc verify``).
 """
 
 from __future__ import annotations
@@ -21,15 +18,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import tempfile
-from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-from esc_cli import __version__
-from esc_cli.base import writelock
 
 # Bump a kind's schema when the layout of what it stores changes.
 SCHEMAS: dict[str, int] = {"dataset": 1, "vae": 1, "sf": 1, "set": 1, "run": 1, "report": 1,
@@ -254,170 +245,3 @@ def check_intact(path: Path, manifest: dict) -> None:
 def partial_dir(out: Path) -> Path:
     return out.parent / f".{out.name}.partial"
 
-
-@dataclass
-class ArtifactWriter:
-    """Writes one artifact atomically.
-
-    ``config`` is hashed into the id; ``runtime`` (workers, device, ...) is recorded in the
-    manifest but does not change the id, since it does not change the result.
-    """
-
-    kind: str
-    config: dict
-    inputs: dict[str, Artifact] = field(default_factory=dict)
-    out: Path | None = None
-    force: bool = False
-    runtime: dict = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        self.id = artifact_id(self.kind, self.config, {k: a.id for k, a in self.inputs.items()})
-        self.out = Path(self.out) if self.out is not None else default_out(self.kind, self.id)
-        self.partial = partial_dir(self.out)
-        self.metrics: dict = {}
-        self.shapes: dict = {}
-        self.dtypes: dict = {}
-        self.extra: dict = {}
-
-    # -- before any work -------------------------------------------------------------------
-    def existing(self) -> Artifact | None:
-        """The complete artifact with this id already at ``out`` (so the stage can skip).
-
-        Raises if ``out`` holds anything else, unless ``force``.
-        """
-        out = self.out
-        if not out.exists():
-            return None
-        if not out.is_dir():
-            raise EscError(f"{out}: is a file; choose another --out")
-        manifest = read_manifest(out)
-        if manifest is not None and manifest.get("id") == self.id:
-            return None if self.force else Artifact(out, manifest)
-        if manifest is None and not any(out.iterdir()):
-            return None
-        if self.force and manifest is not None:
-            return None
-        what = (
-            f"a {manifest.get('kind')} artifact with id {str(manifest.get('id'))[:12]}"
-            if manifest
-            else "files that are not an artifact"
-        )
-        hint = " (--force replaces it)" if manifest else ""
-        raise EscError(f"{out}: already holds {what}; choose another --out{hint}")
-
-    def begin(self) -> Path:
-        """Lock, create (or resume) the partial directory and return it; refused if another
-        live process is writing it (:mod:`esc_cli.base.writelock`)."""
-        self._check_writable()
-        try:
-            writelock.acquire(self.partial)
-        except writelock.LockedByAnother as held:
-            pid = f" (pid {held.pid})" if held.pid else ""
-            raise EscError(f"{self.out}: another esc process{pid} is writing it in "
-                           f"{self.partial}; wait for it to end, or stop it and run this "
-                           "command again to resume") from None
-        _OPEN_WRITERS.add(self)  # only once locked: a refused writer never removes anything
-        if self._read_mark().get("id") != self.id or self.force:
-            for entry in self.partial.iterdir():  # all but the lock this writer holds
-                if entry.is_dir():
-                    shutil.rmtree(entry)
-                elif entry.name != writelock.LOCK_NAME:
-                    entry.unlink()
-        mark = {"id": self.id, "kind": self.kind}
-        try:
-            command = json.loads(os.environ.get(COMMAND_ENV) or "null")
-        except ValueError:
-            command = None
-        if isinstance(command, list):
-            mark["command"] = command
-        (self.partial / PARTIAL_MARK).write_text(json.dumps(mark))
-        return self.partial
-
-    def resumable(self) -> bool:
-        """Whether a partial directory of this very id is waiting (without touching it)."""
-        return self.partial.exists() and self._read_mark().get("id") == self.id
-
-    def _read_mark(self) -> dict:
-        try:
-            return json.loads((self.partial / PARTIAL_MARK).read_text())
-        except (OSError, json.JSONDecodeError):
-            return {}
-
-    def _check_writable(self) -> None:
-        parent = self.out.parent
-        probe_at = parent
-        while not probe_at.exists():
-            probe_at = probe_at.parent
-        if not probe_at.is_dir():
-            raise EscError(
-                f"{self.out}: {probe_at} is a file, not a directory; choose another --out"
-            )
-        try:
-            parent.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryFile(dir=parent):
-                pass
-        except OSError as err:
-            raise EscError(
-                f"{self.out}: cannot write there ({err.strerror}); choose another --out"
-            ) from None
-
-    # -- at the end ------------------------------------------------------------------------
-    def manifest(self) -> dict:
-        return {
-            "kind": self.kind,
-            "schema": SCHEMAS[self.kind],
-            "id": self.id,
-            "esc_version": __version__,
-            "created": datetime.now(UTC).isoformat(timespec="seconds"),
-            "config": self.config,
-            "runtime": self.runtime,
-            "inputs": {
-                k: {"path": str(a.path.resolve()), "id": a.id,
-                    "relpath": os.path.relpath(a.path.resolve(), self.out.resolve())}
-                for k, a in sorted(self.inputs.items())
-            },
-            "metrics": self.metrics,
-            "shapes": self.shapes,
-            "dtypes": self.dtypes,
-            **self.extra,
-        }
-
-    def commit(self) -> Artifact:
-        """Write the manifest last and rename the partial directory into place."""
-        for name in (PARTIAL_MARK, writelock.LOCK_NAME):  # held on until the rename
-            (self.partial / name).unlink(missing_ok=True)
-        manifest = self.manifest()
-        manifest["files"] = file_list(self.partial)
-        manifest["bytes"] = dir_bytes(self.partial)
-        tmp = self.partial / (MANIFEST + ".tmp")
-        tmp.write_text(json.dumps(manifest, indent=2, default=str) + "\n")
-        os.replace(tmp, self.partial / MANIFEST)
-        if self.out.exists():
-            trash = self.out.parent / f".{self.out.name}.old"
-            shutil.rmtree(trash, ignore_errors=True)
-            os.replace(self.out, trash)
-            os.replace(self.partial, self.out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(self.partial, self.out)
-        writelock.release(self.partial)
-        _OPEN_WRITERS.discard(self)
-        return Artifact(self.out, manifest)
-
-    def abandon(self) -> None:
-        """Remove the partial directory (for failures that leave nothing worth resuming)."""
-        shutil.rmtree(self.partial, ignore_errors=True)
-        writelock.release(self.partial)
-        _OPEN_WRITERS.discard(self)
-
-    __hash__ = object.__hash__  # writers are tracked by identity in _OPEN_WRITERS
-
-
-_OPEN_WRITERS: set[ArtifactWriter] = set()
-
-
-def abandon_open_writers() -> None:
-    """Remove the partial directory of every writer that has begun and not committed: a
-    user error stopped its stage (the CLI calls this before printing the error)."""
-    for writer in list(_OPEN_WRITERS):
-        writer.abandon()

@@ -26,6 +26,7 @@ import numpy as np
 import zarr
 
 from esc_cli.base.artifacts import Artifact, EscError, damaged, open_artifact
+from esc_cli.base.seeding import BATCH_SHUFFLE, BLOCK_SHUFFLE, seed_rng
 
 OBS_SHAPE = (7, 7, 3)
 REQUIRED = {"obs": OBS_SHAPE, "next_obs": OBS_SHAPE, "action": (), "domain": (),
@@ -169,7 +170,7 @@ class RandomBatches:
 
     def _rounds(self, epoch: int) -> list[np.ndarray]:
         """The segment indices of each shuffle buffer of ``epoch``."""
-        rng = np.random.default_rng([self.seed, 7, epoch])
+        rng = seed_rng(self.seed, BATCH_SHUFFLE, epoch)
         order = rng.permutation(len(self.segments))
         rounds, current, size = [], [], 0
         for s in order:
@@ -187,7 +188,7 @@ class RandomBatches:
         rows = {k: np.concatenate([p[k] for p in parts]) for k in self.fields}
         n = len(rows[self.fields[0]])
         self.rows_read += n
-        perm = np.random.default_rng([self.seed, 11, epoch, round_]).permutation(n)
+        perm = seed_rng(self.seed, BLOCK_SHUFFLE, epoch, round_).permutation(n)
         return {k: v[perm] for k, v in rows.items()}
 
     def _plan(self) -> Iterator[tuple[int, int, np.ndarray]]:

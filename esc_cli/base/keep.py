@@ -14,14 +14,9 @@ import json
 import shutil
 from pathlib import Path
 
-from esc_cli.base.artifacts import Artifact, EscError, dir_bytes, file_list, open_artifact
+from esc_cli.base.artifacts import EscError, dir_bytes, file_list, open_artifact
 
 KEPT = ("curves.csv",)
-
-
-def is_kept(run: Artifact) -> bool:
-    """Whether a run artifact was kept without its weights."""
-    return run.manifest.get("runtime", {}).get("weights") is False
 
 
 def keep_curves(run_path: Path, dest: Path) -> Path:

@@ -1,5 +1,5 @@
 """One writer per partial directory: an advisory lock (``fcntl.flock``) on ``writer.lock``
-inside it, taken by :meth:`esc_cli.base.artifacts.ArtifactWriter.begin` before anything in
+inside it, taken by :meth:`esc_cli.base.writer.ArtifactWriter.begin` before anything in
 the directory is read or removed.
 
 A second esc process that would write the same artifact (``esc study run`` started twice,

@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from esc_cli.base.seeding import EVAL_EXPLORE, EVAL_RESET, seed_rng
 from esc_cli.envs import TaskEnv, TaskSpec
 from esc_cli.pretrain.domains import N_ACTIONS, VIEW
 
@@ -39,12 +40,12 @@ def score_episodes(seeds: list[int], envs: list[list[TaskEnv]], round_: int, eps
     (N * K,))`` gives the greedy actions (N, K); with ``eps`` > 0 each is replaced by a
     random action with probability ``eps``."""
     n, k = len(seeds), len(envs[0])
-    explore = [np.random.default_rng([s, 5, round_]) for s in seeds]  # used if eps > 0
+    explore = [seed_rng(s, EVAL_EXPLORE, round_) for s in seeds]  # used if eps > 0
     obs = np.zeros((n, k, VIEW, VIEW, 3), np.uint8)
     texts = [[""] * k for _ in range(n)]
     for i, s in enumerate(seeds):
         for j, env in enumerate(envs[i]):
-            obs[i, j], texts[i][j] = env.reset(seed=env_seed(s, 4, round_, j))
+            obs[i, j], texts[i][j] = env.reset(seed=env_seed(s, EVAL_RESET, round_, j))
     active = np.ones((n, k), bool)
     success = np.zeros((n, k))
     returns = np.zeros((n, k))

@@ -22,9 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from esc_cli.base.artifacts import Artifact, ArtifactWriter, EscError, dir_bytes
+from esc_cli.base.artifacts import Artifact, EscError, dir_bytes
 from esc_cli.base.console import progress
 from esc_cli.base.data import OBS_SHAPE
+from esc_cli.base.writer import ArtifactWriter
 from esc_cli.interop.minari_io import (
     DONE,
     LABELS,

@@ -23,9 +23,10 @@ import zarr
 from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec
 
 from esc_cli.base import stopping
-from esc_cli.base.artifacts import Artifact, ArtifactWriter, EscError, dir_bytes
+from esc_cli.base.artifacts import Artifact, EscError, dir_bytes
 from esc_cli.base.console import progress
 from esc_cli.base.raysession import check_backend, import_ray
+from esc_cli.base.writer import ArtifactWriter
 from esc_cli.pretrain.domains import make_domains
 from esc_cli.pretrain.raycollect import collect_domains
 from esc_cli.pretrain.rollout import ARRAYS, BLOCK, CollectConfig, domain_samples  # noqa: F401

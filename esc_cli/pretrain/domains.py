@@ -34,10 +34,6 @@ BALL_COLORS = ("red", "yellow", "purple", "grey", "blue")
 ROOMS_OF_LAYOUT = [1] + [2] * 4 + [4] * 10
 
 
-def domain_index(layout: int, placement: int) -> int:
-    return placement * N_LAYOUTS + layout
-
-
 def layout_of(domain: int) -> tuple[int, int]:
     """(layout, placement) of domain index ``domain``."""
     return domain % N_LAYOUTS, domain // N_LAYOUTS

@@ -29,9 +29,10 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from esc_cli.base.artifacts import Artifact, ArtifactWriter, EscError, damaged, open_artifact
+from esc_cli.base.artifacts import Artifact, EscError, damaged, open_artifact
 from esc_cli.base.console import progress
 from esc_cli.base.data import iter_batches, open_dataset
+from esc_cli.base.writer import ArtifactWriter
 from esc_cli.pretrain.projection import Projection
 
 SET_FILE = "prototypes.safetensors"

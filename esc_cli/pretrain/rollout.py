@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from esc_cli.base.artifacts import EscError
+from esc_cli.base.seeding import COLLECT_DOMAIN
 from esc_cli.pretrain.domains import N_ACTIONS, N_DOMAINS, VIEW, DomainEnv
 
 BLOCK = 8192  # samples a worker sends at a time (~2.4 MB of views)
@@ -51,7 +52,7 @@ ARRAYS: dict[str, tuple[tuple[int, ...], str]] = {
 
 def domain_samples(spec: dict, config: CollectConfig, block: int = BLOCK):
     """Yield (start, arrays) blocks of one domain's samples, in episode order."""
-    seeds = np.random.SeedSequence([config.seed, 3, spec["domain"]]).generate_state(2)
+    seeds = np.random.SeedSequence([config.seed, COLLECT_DOMAIN, spec["domain"]]).generate_state(2)
     env = DomainEnv(spec, max_steps=config.episode_length)
     actions_rng = np.random.default_rng(seeds[1])
     obs, _ = env.reset(seed=int(seeds[0]))

@@ -29,11 +29,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from esc_cli.base.artifacts import Artifact, ArtifactWriter, EscError, open_artifact
+from esc_cli.base.artifacts import Artifact, EscError, open_artifact
 from esc_cli.base.configfields import added, recorded
 from esc_cli.base.data import RandomBatches, open_dataset
 from esc_cli.base.device import resolve_device, to_tensor, torch_threads
+from esc_cli.base.seeding import PROBE_SPLIT, SF_EVAL_SHUFFLE, seed_rng
 from esc_cli.base.stage import Stage, check_runtime, recent_means, restore_steps, train_steps
+from esc_cli.base.writer import ArtifactWriter
 from esc_cli.pretrain.networks import (
     N_ACTIONS,
     DomainClassifier,
@@ -198,7 +200,7 @@ def domain_probe(features: np.ndarray, domain: np.ndarray, fit: np.ndarray, seed
 
 def probe_split(domain: np.ndarray, seed: int) -> np.ndarray:
     """(n,) bool: a seeded random half of each domain's rows, to fit the probe on."""
-    rng = np.random.default_rng([seed, 13])
+    rng = seed_rng(seed, PROBE_SPLIT)
     fit = np.zeros(len(domain), dtype=bool)
     for d in np.unique(domain):
         rows = np.flatnonzero(domain == d)
@@ -214,7 +216,7 @@ def evaluate(heads: Heads, vae, held: dict, config: SFConfig, device: torch.devi
     and on phi (fit on a random half of each domain's held-out rows, scored on the rest)."""
     for net in (heads.sf, heads.classifier, heads.discriminator):
         net.eval()
-    generator = torch.Generator().manual_seed(config.seed + 1)
+    generator = torch.Generator().manual_seed(config.seed + SF_EVAL_SHUFFLE)
     n = len(held["obs"])
     psi_rows, phi_rows = [], []
     td, mi, adv_correct = 0.0, 0.0, 0.0

@@ -16,10 +16,11 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from esc_cli.base.artifacts import Artifact, ArtifactWriter, EscError, damaged, open_artifact
+from esc_cli.base.artifacts import Artifact, EscError, damaged, open_artifact
 from esc_cli.base.data import OBS_SHAPE, RandomBatches, iter_batches, open_dataset, split
 from esc_cli.base.device import resolve_device, torch_threads
 from esc_cli.base.stage import MODEL_FILE, Stage, check_runtime, restore_steps, train_steps
+from esc_cli.base.writer import ArtifactWriter
 from esc_cli.pretrain.networks import CATEGORIES, CHANNELS, VAE
 
 
