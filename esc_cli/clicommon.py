@@ -1,9 +1,14 @@
-"""What every esc command shares: the option types, and the decorators that turn bad input
-into one line and exit 2 (``user_errors``) and re-hash inputs first (``verifies``)."""
+"""What every esc command shares: the option types; the options made from a stage's config
+dataclass (``config_options``); the tail of every command that writes an artifact,
+``--verify-inputs --out --force --json`` (``writes_artifact``); and the decorator that turns
+bad input into one line and exit 2 (``user_errors``)."""
 
 from __future__ import annotations
 
 import functools
+import inspect
+import typing
+from dataclasses import MISSING, dataclass
 from pathlib import Path
 from typing import Annotated
 
@@ -12,7 +17,8 @@ from rich.markup import escape
 
 from esc_cli.base import stopping
 from esc_cli.base.artifacts import EscError
-from esc_cli.base.console import console
+from esc_cli.base.console import console, report
+from esc_cli.base.options import HELP, flag_name, option_fields
 from esc_cli.base.verify import verify_inputs
 from esc_cli.base.writer import abandon_open_writers
 
@@ -25,20 +31,9 @@ Json = Annotated[bool, typer.Option("--json", help="Print the manifest as JSON o
 Device = Annotated[str, typer.Option(help="Torch device: cpu, or cuda when present.")]
 # options the two training stages share
 DatasetIn = Annotated[Path, typer.Option("--dataset", help="A dataset artifact (esc collect).")]
-Steps = Annotated[int, typer.Option(help="Gradient steps.")]
-BatchSize = Annotated[int, typer.Option(help="Samples per mini-batch.")]
-Holdout = Annotated[float, typer.Option(help="Held-out fraction of each domain.")]
 CheckpointEvery = Annotated[int, typer.Option(help="Steps between checkpoints.")]
 Resume = Annotated[bool, typer.Option(help="Continue an interrupted run.")]
 Threads = Annotated[int, typer.Option(help="Torch CPU threads (0: torch's default).")]
-# the task options finetune and diagnose share
-Task = Annotated[str, typer.Option(
-    help="goal, pickup-grey-box, put-near, or a registered MiniGrid/BabyAI id.")]
-RoomSize = Annotated[int | None, typer.Option(
-    help="Grid size with walls, for goal / pickup-grey-box / put-near (default 8/6/6).")]
-Boxes = Annotated[int | None, typer.Option(help="put-near: coloured boxes (default 1).")]
-MaxEpisodeSteps = Annotated[int | None, typer.Option(
-    help="Built-in tasks: steps per episode (default 100).")]
 Backend = Annotated[str, typer.Option(
     help="local (this machine's processes) or ray (Ray tasks: pip install -e '.[ray]').")]
 RayAddress = Annotated[str | None, typer.Option(
@@ -88,21 +83,102 @@ def user_errors(fn):
     return wrapper
 
 
-def verifies(*names: str):
-    """``--verify-inputs``: before the command runs, re-hash the artifacts its parameters
-    ``names`` point at (a path, a list of paths, or None) and their lineage."""
+KEYWORD = inspect.Parameter.KEYWORD_ONLY
+
+
+def config_option(cls, name: str):
+    """The option of field ``name`` of the config dataclass ``cls``, as an annotation (for a
+    command that takes a field of a config it does not build: diagnose's task options)."""
+    f = next(f for f in option_fields(cls) if f.name == name)
+    return _annotation(f, typing.get_type_hints(cls)[name])
+
+
+def config_options(cls, build=None):
+    """In place of the command's ``config`` parameter, one option per option field of the
+    config dataclass ``cls`` (:mod:`esc_cli.base.options`), in the fields' order; the command
+    is called with ``config=build(**values)`` (default ``cls(**values)``), values by field."""
+    hints = typing.get_type_hints(cls)
+    by_param = {flag_name(f): f for f in option_fields(cls)}
+    params = [inspect.Parameter(name, KEYWORD, default=_default(f),
+                                annotation=_annotation(f, hints[f.name]))
+              for name, f in by_param.items()]
 
     def decorate(fn):
         @functools.wraps(fn)
         def wrapper(*args, **kwargs):
-            if kwargs.get("verify_inputs_"):
+            values = {f.name: kwargs.pop(name) for name, f in by_param.items()}
+            return fn(*args, config=(build or cls)(**values), **kwargs)
+
+        return _splice(wrapper, fn, "config", params)
+
+    return decorate
+
+
+def _annotation(f, hint):
+    meta = f.metadata
+    kind = meta["cli_type"] or hint  # what the command line takes
+    decls = (meta["flag"],) if meta["flag"] else ()
+    return Annotated[kind, typer.Option(*decls, help=meta[HELP],
+                                        show_default=meta["show_default"])]
+
+
+def _default(f):
+    """A field's default on the command line (none: the option is required)."""
+    if f.metadata["cli_default"] is not MISSING:
+        return f.metadata["cli_default"]
+    if f.default is not MISSING:
+        return f.default
+    return f.default_factory() if f.default_factory is not MISSING else inspect.Parameter.empty
+
+
+def _splice(wrapper, fn, name: str, params: list[inspect.Parameter]):
+    """Give ``wrapper`` the signature of ``fn`` with its parameter ``name`` replaced by
+    ``params`` (Typer reads a command's options from its signature)."""
+    own = inspect.signature(fn, eval_str=True).parameters
+    if name not in own:
+        raise TypeError(f"{fn.__name__}: no parameter {name!r} to put the options in")
+    new = [q for p in own.values()
+           for q in (params if p.name == name else [p.replace(kind=KEYWORD)])]
+    wrapper.__signature__ = inspect.Signature(new)
+    wrapper.__annotations__ = {p.name: p.annotation for p in new}
+    return wrapper
+
+
+@dataclass(frozen=True)
+class Output:
+    """Where a command writes its artifact and how it tells (``--out --force --json``)."""
+
+    out: Path | None
+    force: bool
+    as_json: bool
+
+    def report(self, artifact, skipped: bool) -> None:
+        report(artifact, self.as_json, skipped)
+
+
+def writes_artifact(*inputs: str):
+    """In place of the command's ``output`` parameter (an :class:`Output`), the tail of every
+    command that writes an artifact: ``--verify-inputs`` when it has inputs (before the
+    command runs, re-hash the artifacts its parameters ``inputs`` name, each a path, a list
+    of paths or None, and their lineage), then ``--out``, ``--force`` and ``--json``."""
+    tail = [inspect.Parameter("verify_inputs_", KEYWORD, default=False,
+                              annotation=VerifyInputs)] if inputs else []
+    tail += [inspect.Parameter("out", KEYWORD, default=None, annotation=Out),
+             inspect.Parameter("force", KEYWORD, default=False, annotation=Force),
+             inspect.Parameter("as_json", KEYWORD, default=False, annotation=Json)]
+
+    def decorate(fn):
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            if kwargs.pop("verify_inputs_", False):
                 paths = []
-                for name in names:
+                for name in inputs:
                     value = kwargs.get(name)
                     paths += value if isinstance(value, list) else [value] if value else []
                 verify_inputs(paths)
-            return fn(*args, **kwargs)
+            output = Output(kwargs.pop("out"), kwargs.pop("force"), kwargs.pop("as_json"))
+            return fn(*args, output=output, **kwargs)
 
-        return wrapper
+        return _splice(wrapper, fn, "output", tail)
 
     return decorate

@@ -9,14 +9,8 @@ from typing import Annotated
 
 import typer
 
-from esc_cli.base.console import console, pairs_table, report
-from esc_cli.clicommon import (
-    Force,
-    Json,
-    MinariPath,
-    Out,
-    user_errors,
-)
+from esc_cli.base.console import console, pairs_table
+from esc_cli.clicommon import MinariPath, Output, user_errors, writes_artifact
 
 export_app = typer.Typer(help="Write esc artifacts in other tools' formats.",
                          no_args_is_help=True)
@@ -51,6 +45,7 @@ def export_minari(
 
 @import_app.command("minari")
 @user_errors
+@writes_artifact()
 def import_minari(
     dataset_id: Annotated[str, typer.Argument(help="A Minari id present locally, e.g. "
                                               "esc/minigrid-random-v0.")],
@@ -63,14 +58,13 @@ def import_minari(
     drop_done: Annotated[bool, typer.Option(
         help="Leave out the episodes that take MiniGrid's done (action 6) instead of "
              "refusing the dataset.")] = False,
-    out: Out = None,
-    force: Force = False,
-    as_json: Json = False,
+    *,
+    output: Output,
 ) -> None:
     """Turn a local Minari dataset of MiniGrid views into a dataset artifact."""
     from esc_cli.interop import minari_import
 
     artifact, skipped = minari_import.import_minari(
-        dataset_id, out=out, minari_path=minari_path, domain_labels=domain_labels,
-        drop_done=drop_done, force=force, quiet=as_json)
-    report(artifact, as_json, skipped)
+        dataset_id, out=output.out, minari_path=minari_path, domain_labels=domain_labels,
+        drop_done=drop_done, force=output.force, quiet=output.as_json)
+    output.report(artifact, skipped)

@@ -32,6 +32,7 @@ from safetensors.torch import load_file, save_file
 from esc_cli.base.artifacts import Artifact, EscError, damaged, open_artifact
 from esc_cli.base.console import progress
 from esc_cli.base.data import iter_batches, open_dataset
+from esc_cli.base.options import option
 from esc_cli.base.writer import ArtifactWriter
 from esc_cli.pretrain.projection import Projection
 
@@ -43,12 +44,18 @@ FIELDS = ("obs", "action")
 
 @dataclass(frozen=True)
 class BuildSetConfig:
-    k: int = 10_000  # N, the number of prototypes (the paper's 10K)
-    fit_samples: int = 0  # samples the clustering is fitted on; 0 = all, up to FIT_CAP
-    seed: int = 0
-    max_iter: int = 50  # Lloyd updates at most
-    tol: float = 1e-3  # stop when the objective improves by less than this fraction
-    init: str = "auto"  # k-means++ while cheap (k x pairs <= KPP_MAX_WORK), else random
+    """build-set's options (each a flag of ``esc build-set``)."""
+
+    k: int = option(10_000, "N, the number of prototypes.")  # the paper's 10K
+    fit_samples: int = option(
+        0, f"Samples the clustering is fitted on, spread over all domains (0: all, at most "
+           f"{FIT_CAP:,}); every sample is assigned afterwards.")
+    seed: int = option(0, "Seed of the k-means start.")
+    max_iter: int = option(50, "Lloyd updates at most.")
+    tol: float = option(1e-3, "Stop when inertia improves by less than this fraction.")
+    # k-means++ while cheap (k x pairs <= KPP_MAX_WORK)
+    init: str = option("auto", "Start: auto (k-means++ while cheap, else random pairs by "
+                               "count), k-means++ or random.")
 
     def validate(self) -> None:
         if self.k < 1:

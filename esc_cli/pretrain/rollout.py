@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from esc_cli.base.artifacts import EscError
+from esc_cli.base.options import option
 from esc_cli.base.seeding import COLLECT_DOMAIN
 from esc_cli.pretrain.domains import N_ACTIONS, N_DOMAINS, VIEW, DomainEnv
 
@@ -17,10 +18,12 @@ BLOCK = 8192  # samples a worker sends at a time (~2.4 MB of views)
 
 @dataclass(frozen=True)
 class CollectConfig:
-    domains: int = N_DOMAINS
-    samples_per_domain: int = 1_000_000
-    episode_length: int = 100
-    seed: int = 0
+    """collect's options (each a flag of ``esc collect``)."""
+
+    domains: int = option(N_DOMAINS, f"Use the first N of the {N_DOMAINS} domains.")
+    samples_per_domain: int = option(1_000_000, "Samples collected per domain.")
+    episode_length: int = option(100, "Steps per episode before reset.")
+    seed: int = option(0, "Seed of the layouts, placements and policy.")
 
     def validate(self) -> None:
         if not 1 <= self.domains <= N_DOMAINS:

@@ -30,9 +30,10 @@ import torch
 import torch.nn.functional as F
 
 from esc_cli.base.artifacts import Artifact, EscError, open_artifact
-from esc_cli.base.configfields import added, recorded
+from esc_cli.base.configfields import recorded
 from esc_cli.base.data import RandomBatches, open_dataset
 from esc_cli.base.device import resolve_device, to_tensor, torch_threads
+from esc_cli.base.options import option
 from esc_cli.base.seeding import PROBE_SPLIT, SF_EVAL_SHUFFLE, seed_rng
 from esc_cli.base.stage import Stage, check_runtime, recent_means, restore_steps, train_steps
 from esc_cli.base.writer import ArtifactWriter
@@ -63,24 +64,31 @@ NETS = ("sf", "classifier", "discriminator", "target")  # the heads a checkpoint
 
 @dataclass(frozen=True)
 class SFConfig:
-    gamma: float = 0.95
-    cumulant: str = "current"  # the cumulant of the TD target: phi(x) or phi(x')
-    lambda_u: float = 1.0  # weight of the adversarial domain term (MI upper bound)
-    lambda_l: float = 1.0  # weight of the JSD MI lower bound between psi and x
-    steps: int = 3000
-    batch_size: int = 256
-    lr: float = 3e-4
-    head_lr: float = 1e-3  # learning rate of the domain classifier and the discriminator
-    hidden: int = 256
-    head_hidden: int = 128  # width of the domain classifier and the discriminator
-    tau: float = 0.01  # Polyak rate of the target network
-    seed: int = 0
-    holdout: float = 0.1
-    eval_per_domain: int = 500
-    # ours, not the paper's (issue 23 item 7), each recorded only when set: the adversary
-    # sees psi standardised (a probe's view), and takes this many steps per psi step
-    adversary_norm: bool = added(False)
-    adversary_steps: int = added(1)
+    """train-sf's options (each field with an ``option`` is a flag of ``esc train-sf``)."""
+
+    gamma: float = option(0.95, "Discount of the successor features.")
+    cumulant: str = option(
+        "current", "TD cumulant: current = phi(x) (Eq. 2-3), next = phi(x') (Eq. 1).")
+    lambda_u: float = option(1.0, "Weight of the adversarial domain term.")  # MI upper bound
+    lambda_l: float = option(1.0, "Weight of the JSD MI lower bound.")  # between psi and x
+    steps: int = option(3000, "Gradient steps.")
+    batch_size: int = option(256, "Samples per mini-batch.")
+    lr: float = option(3e-4, "Adam learning rate of psi.")
+    # the domain classifier q(Y|psi) and the discriminator T(x, psi)
+    head_lr: float = option(1e-3, "Learning rate of q(Y|psi) and T(x, psi).")
+    hidden: int = option(256, "Width of the psi MLP layers.")
+    head_hidden: int = 128  # width of the two heads: not an option
+    tau: float = option(0.01, "Polyak rate of the target network.")
+    seed: int = option(0, "Seed of init, batches and shuffles.")
+    holdout: float = option(0.1, "Held-out fraction of each domain.")
+    eval_per_domain: int = 500  # held-out rows per domain for the metrics: not an option
+    # ours, not the paper's, each recorded only when set
+    adversary_norm: bool = option(
+        False, "Ours: the adversary sees psi standardised (BatchNorm), as a domain probe.",
+        added=True)
+    adversary_steps: int = option(
+        1, "Ours: the adversary's own steps per psi step (1: the paper's joint step).",
+        added=True)
 
     def validate(self) -> None:
         for name in ("steps", "batch_size", "hidden", "head_hidden", "eval_per_domain",

@@ -19,6 +19,7 @@ from safetensors.torch import load_file
 from esc_cli.base.artifacts import Artifact, EscError, damaged, open_artifact
 from esc_cli.base.data import OBS_SHAPE, RandomBatches, iter_batches, open_dataset, split
 from esc_cli.base.device import resolve_device, torch_threads
+from esc_cli.base.options import option
 from esc_cli.base.stage import MODEL_FILE, Stage, check_runtime, restore_steps, train_steps
 from esc_cli.base.writer import ArtifactWriter
 from esc_cli.pretrain.networks import CATEGORIES, CHANNELS, VAE
@@ -26,15 +27,18 @@ from esc_cli.pretrain.networks import CATEGORIES, CHANNELS, VAE
 
 @dataclass(frozen=True)
 class VAEConfig:
-    latent_dim: int = 32
-    hidden: int = 256
-    steps: int = 3000
-    batch_size: int = 256
-    lr: float = 1e-3
-    beta: float = 1.0  # weight of the KL term (1 = the ELBO)
-    seed: int = 0
-    holdout: float = 0.1  # last fraction of each domain's rows, never trained on
-    eval_per_domain: int = 500  # held-out rows per domain used for the metrics
+    """train-vae's options (each field with an ``option`` is a flag of ``esc train-vae``)."""
+
+    latent_dim: int = option(32, "Size d of the latent phi.")
+    hidden: int = option(256, "Width of the MLP layers.")
+    steps: int = option(3000, "Gradient steps.")
+    batch_size: int = option(256, "Samples per mini-batch.")
+    lr: float = option(1e-3, "Adam learning rate.")
+    beta: float = option(1.0, "Weight of the KL term (1 = ELBO).")
+    seed: int = option(0, "Seed of init, batches and sampling.")
+    # the last fraction of each domain's rows, never trained on
+    holdout: float = option(0.1, "Held-out fraction of each domain.")
+    eval_per_domain: int = 500  # held-out rows per domain for the metrics: not an option
 
     def validate(self) -> None:
         for name in ("latent_dim", "hidden", "steps", "batch_size", "eval_per_domain"):

@@ -62,33 +62,30 @@ from __future__ import annotations
 
 import fnmatch
 import os
-import re
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 from esc_cli.analysis.runlabels import run_label
 from esc_cli.base.artifacts import Artifact, EscError, artifact_id, open_artifact
-from esc_cli.downstream.finetune import NEEDS_SET, RANDOM, FinetuneConfig, run_config
-from esc_cli.downstream.hyper import make_hyper, needs_counts_set
 from esc_cli.downstream.protocol import DEFAULT_PROTOCOL, expand
+from esc_cli.downstream.runconfig import FinetuneConfig, run_config
 from esc_cli.envs import resolve_task
+from esc_cli.methods.registry import METHODS, get_method, make_hyper, needs_set
+from esc_cli.rl.bonus import needs_counts_set
+from esc_cli.runners.studykeys import (
+    REPORTS_TEMPLATE,
+    RUN_OPTIONS,
+    RUNS_TEMPLATE,
+    TASK_OPTIONS,
+    as_keys,
+    check_keys,
+)
 
 WORK_ROOT = Path("artifacts") / "studies"  # full runs (with weights), while they run
-RUN_OPTIONS = {"seeds": int, "steps": int, "eval_every": int, "eval_episodes": int,
-               "eval_epsilon": "epsilons", "seed": int, "precision": str, "protocol": str,
-               "hp": dict, "shards": int}
-TASK_OPTIONS = {"id": str, "room_size": int, "boxes": int, "max_episode_steps": int}
-TOP_KEYS = {"name": str, "set": str, "dir": str, "runs": str, "reports": str, "tasks": dict,
-            "arms": dict, **RUN_OPTIONS}
-TASK_KEYS = {**TASK_OPTIONS, **RUN_OPTIONS}
-ARM_KEYS = {"method": str, "tasks": list, "control": "arms", **RUN_OPTIONS}
-RUNS_TEMPLATE = "runs/{task}/{arm}"
-REPORTS_TEMPLATE = "{task}"
-NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")  # a name that is also a directory
-# finetune's messages name its command-line flags; in a study they are keys
-FLAGS = re.compile(r"--(hp|seeds|steps|eval-every|eval-episodes|eval-epsilon|seed|precision|"
-                   r"protocol|method|task|room-size|boxes|max-episode-steps)\b")
+# the run options FinetuneConfig takes as they are (the others are turned into its values)
+AS_GIVEN = tuple(k for k in RUN_OPTIONS if k in {f.name for f in fields(FinetuneConfig)}
+                 and k not in ("eval_epsilon", "protocol"))
 
 
 @dataclass(frozen=True)
@@ -192,62 +189,29 @@ def _load(file: Path, set_path: Path | None, dir: Path | None, tasks_override: d
     def fail(where: str, what: str) -> EscError:
         return EscError(f"{file}: {where}: {what}")
 
-    _check_keys(data, TOP_KEYS, "the top level", fail)
-    for key in ("name", "tasks", "arms"):
-        if key not in data:
-            raise fail(key, "missing; a study needs a name, [tasks.NAME] and [arms.NAME]")
-    name = data["name"]
-    if not NAME.match(name):
-        raise fail("name", f"{name!r}: letters, digits, '.', '_' and '-' only (it names "
-                   "a directory)")
-    tasks, arms = data["tasks"], data["arms"]
-    for what, table, keys in (("tasks", tasks, TASK_KEYS), ("arms", arms, ARM_KEYS)):
-        if not table:
-            raise fail(what, f"empty; give at least one [{what}.NAME]")
-        for key, value in table.items():
-            if not NAME.match(key):
-                raise fail(f"{what}.{key}", "letters, digits, '.', '_' and '-' only (it "
-                           "names a directory)")
-            if not isinstance(value, dict):
-                raise fail(f"{what}.{key}", f"expected a table [{what}.{key}]")
-            _check_keys(value, keys, f"{what}.{key}", fail)
-    for arm, table in arms.items():
-        if "method" not in table:
-            raise fail(f"arms.{arm}", "has no method; give method = \"dqn\" (or "
-                       "dqn-embodied, er, dqn-vae, dqn-no-text, random)")
-        for task in table.get("tasks", []):
-            if not isinstance(task, str) or task not in tasks:
-                raise fail(f"arms.{arm}.tasks", f"{task!r}: not a task of this study; its "
-                           f"tasks: {', '.join(tasks)}")
-    controls = {arm: _controls(arm, table["control"], arms, fail)
-                for arm, table in arms.items() if "control" in table}
-
+    controls = check_keys(data, fail)
+    name, tasks, arms = data["name"], data["tasks"], data["arms"]
     root = file.parent
     study_dir = (Path(dir) if dir is not None
                  else Path(os.path.normpath(root / data.get("dir", name))))
-    runs, reports = data.get("runs", RUNS_TEMPLATE), data.get("reports", REPORTS_TEMPLATE)
-    # a study of one task may lay its runs out by arm alone (esc pipeline's runs/<method>)
-    needed = ("arm",) if len(tasks) == 1 else ("task", "arm")
-    for key, template, fields, must in (("runs", runs, ("task", "arm"), needed),
-                                        ("reports", reports, ("task",), ("task",))):
-        try:
-            filled = template.format(**{f: f"<{f}>" for f in fields})
-        except (KeyError, IndexError, ValueError):
-            raise fail(key, f"{template!r}: may name only "
-                       f"{' and '.join('{' + f + '}' for f in fields)}") from None
-        if not all(f"<{f}>" in filled for f in must):
-            raise fail(key, f"{template!r}: must name "
-                       f"{' and '.join('{' + f + '}' for f in must)}")
-
     for task, table in tasks.items():  # the name first (a registered id takes no sizes)
         try:
             resolve_task(table.get("id", task))
             resolve_task(table.get("id", task), table.get("room_size"), table.get("boxes"),
                          table.get("max_episode_steps"))
         except EscError as err:
-            raise fail(f"tasks.{task}", _keys(str(err))) from None
+            raise fail(f"tasks.{task}", as_keys(str(err))) from None
     set_art = None if set_pending else _open_set(data, arms, root, set_path, fail)
-    work = WORK_ROOT / name
+    cells = _cells(data, study_dir, set_art, set_pending, fail)
+    return Study(file, name, study_dir, tuple(tasks), tuple(arms), cells,
+                 data.get("reports", REPORTS_TEMPLATE), controls)
+
+
+def _cells(data: dict, study_dir: Path, set_art: Artifact | None, set_pending: bool,
+           fail) -> tuple[Cell, ...]:
+    """Every (task, arm) of the file, in its order, with its shards."""
+    tasks, arms, runs = data["tasks"], data["arms"], data.get("runs", RUNS_TEMPLATE)
+    work = WORK_ROOT / data["name"]
     cells = []
     for task, task_table in tasks.items():
         labels: dict[str, str] = {}
@@ -269,49 +233,13 @@ def _load(file: Path, set_path: Path | None, dir: Path | None, tasks_override: d
                            "ablation, or drop it")
             labels[label] = arm
             cells.append(cell)
-    return Study(file, name, study_dir, tuple(tasks), tuple(arms), tuple(cells), reports,
-                 controls)
-
-
-def _controls(arm: str, given: str | list, arms: dict, fail) -> tuple[str, ...]:
-    """An arm's ``control``: one arm or a list of them, each another arm of the study."""
-    names = (given,) if isinstance(given, str) else tuple(given)
-    for name in names:
-        if name not in arms or name == arm:
-            raise fail(f"arms.{arm}.control", f"{name!r}: not another arm of this study; its "
-                       f"arms: {', '.join(a for a in arms if a != arm)}")
-    return names
-
-
-def _check_keys(table: dict, known: dict, where: str, fail) -> None:
-    for key, value in table.items():
-        if key not in known:
-            raise fail(where, f"unknown key '{key}'; known keys: {', '.join(known)}")
-        kind = known[key]
-        if kind == "epsilons":
-            values = value if isinstance(value, list) else [value]
-            ok = values and all(isinstance(v, int | float) and not isinstance(v, bool)
-                                for v in values)
-            want = "a probability, or a list of them"
-        elif kind == "arms":
-            values = [value] if isinstance(value, str) else value
-            ok = isinstance(values, list) and values and all(isinstance(v, str) for v in values)
-            want = "an arm's name, or a list of them"
-        elif kind is int:
-            ok, want = isinstance(value, int) and not isinstance(value, bool), "an integer"
-        elif kind is list:
-            ok, want = isinstance(value, list), "a list"
-        else:
-            ok, want = isinstance(value, kind), {str: "a string", dict: "a table"}[kind]
-        if not ok:
-            raise fail(f"{where}.{key}" if where != "the top level" else key,
-                       f"{value!r}: expected {want}")
+    return tuple(cells)
 
 
 def _open_set(data: dict, arms: dict, root: Path, set_path: Path | None,
               fail) -> Artifact | None:
     """The set, if an arm needs one: it must exist and pass open's checks, its sf with it."""
-    needs = [a for a, t in arms.items() if t["method"] in NEEDS_SET]
+    needs = [a for a, t in arms.items() if needs_set(t["method"])]
     if not needs and "set" not in data and set_path is None:
         return None  # a cell whose count bonus needs the set refuses itself (_cell)
     if "set" not in data and set_path is None:
@@ -357,29 +285,18 @@ def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
     options = {k: v for layer in layers for k, v in layer.items() if k in RUN_OPTIONS}
     method = arm_table["method"]
     # random has no network: the hp every arm shares (top level, task) are not its own
-    shared = () if method == RANDOM else (data, task_table)
+    shared = () if not (method in METHODS and METHODS[method].learns) else (data, task_table)
     hp = {k: _hp_text(v) for layer in (*shared, arm_table) for k, v in layer.get("hp", {}).items()}
     try:
-        given = options.get("eval_epsilon")
-        epsilons = None if given is None else tuple(
-            float(e) for e in (given if isinstance(given, list) else [given]))
-        epsilons, hyper = expand(options.get("protocol"), method, epsilons, hp)
-        config = FinetuneConfig(
-            task=task_table.get("id", task), method=method,
-            **{k: options[k] for k in ("seeds", "steps", "eval_every", "eval_episodes", "seed",
-                                       "precision") if k in options},
-            room_size=task_table.get("room_size"), boxes=task_table.get("boxes"),
-            max_episode_steps=task_table.get("max_episode_steps"), hyper=hyper,
-            eval_epsilon=epsilons[0] if len(epsilons) == 1 else epsilons,
-            protocol=options.get("protocol") or DEFAULT_PROTOCOL)
+        config = _finetune_config(task_table.get("id", task), task_table, method, options, hp)
         config.validate()
         spec = resolve_task(config.task, config.room_size, config.boxes,
                             config.max_episode_steps)
         hyper = make_hyper(method, config.hyper)
         manifest_config = run_config(config, spec, hyper)
     except EscError as err:
-        raise fail(f"{task}/{arm}", _keys(str(err))) from None
-    uses_set = method in NEEDS_SET or needs_counts_set(hyper)
+        raise fail(f"{task}/{arm}", as_keys(str(err))) from None
+    uses_set = needs_set(method) or needs_counts_set(hyper)
     if uses_set and set_art is None and not set_pending:
         raise fail(f"{task}/{arm}", f"hp bonus_over = \"{hyper.bonus_over}\" counts over a "
                    "set's prototypes: give the study a set = \"path/to/set\"")
@@ -389,9 +306,18 @@ def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
     return config, manifest_config, run_id, set_path
 
 
-def _keys(message: str) -> str:
-    """finetune's message with its flags named as the study file's keys."""
-    return FLAGS.sub(lambda m: m.group(1).replace("-", "_"), message)
+def _finetune_config(task: str, task_table: dict, method: str, options: dict,
+                     hp: dict) -> FinetuneConfig:
+    """The config ``esc finetune`` builds from the same options (``protocol`` expanded)."""
+    given = options.get("eval_epsilon")
+    epsilons = None if given is None else tuple(
+        float(e) for e in (given if isinstance(given, list) else [given]))
+    epsilons, hyper = expand(options.get("protocol"), method, epsilons, hp)
+    return FinetuneConfig(
+        task=task, method=method, **{k: options[k] for k in AS_GIVEN if k in options},
+        **{k: task_table.get(k) for k in TASK_OPTIONS if k != "id"}, hyper=hyper,
+        eval_epsilon=epsilons[0] if len(epsilons) == 1 else epsilons,
+        protocol=options.get("protocol") or DEFAULT_PROTOCOL)
 
 
 def _hp_text(value):
@@ -408,12 +334,9 @@ def input_ids(method: str, set_art: Artifact | None, hyper=None) -> dict[str, st
     lineage: the vae and dataset need not be here. A count bonus over prototypes (or as many
     random groups) adds the set and its sf, whatever the method."""
     counts = hyper is not None and needs_counts_set(hyper)
-    if (method not in NEEDS_SET or method == RANDOM) and not counts:
+    needs = set(get_method(method).needs) | ({"set", "sf"} if counts else set())
+    if not needs:
         return {}
     sf = set_art.input_artifact("sf")
-    set_ids = {"set": set_art.id, "sf": sf.id}
-    if method == "dqn-embodied" or method not in NEEDS_SET:
-        return set_ids
-    own = ({"vae": sf.inputs["vae"]["id"]} if method == "dqn-vae"
-           else {"dataset": sf.inputs["dataset"]["id"]})  # er
-    return {**own, **set_ids} if counts else own
+    ids = {"set": set_art.id, "sf": sf.id} if "sf" in needs else {}
+    return ids | {piece: sf.inputs[piece]["id"] for piece in ("vae", "dataset") if piece in needs}
