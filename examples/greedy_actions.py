@@ -22,9 +22,8 @@ from safetensors.torch import load_file
 
 from esc_cli.base.artifacts import open_artifact
 from esc_cli.base.device import torch_threads
-from esc_cli.base.seeding import EXAMPLE_RESET
+from esc_cli.base.seeding import EXAMPLE_RESET, stream_seed
 from esc_cli.downstream import finetune as ft
-from esc_cli.downstream.evaluation import env_seed
 from esc_cli.downstream.pretrained import open_pretrained
 from esc_cli.downstream.runner import Runner
 from esc_cli.envs import TaskEnv, resolve_task
@@ -66,8 +65,8 @@ def play(runner: Runner, episodes: int) -> dict:
     stuck = np.zeros((n, episodes))
     for j in range(episodes):
         envs = [TaskEnv(runner.spec) for _ in range(n)]
-        first = [env.reset(seed=env_seed(s, EXAMPLE_RESET, j)) for env, s in zip(envs, runner.seeds,
-                                                                        strict=True)]
+        first = [env.reset(seed=stream_seed(s, EXAMPLE_RESET, j))
+                 for env, s in zip(envs, runner.seeds, strict=True)]
         obs = np.stack([view for view, _ in first])  # (N, 7, 7, 3)
         texts = [text for _, text in first]
         active = np.ones(n, bool)

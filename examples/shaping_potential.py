@@ -39,8 +39,7 @@ import torch
 from safetensors.torch import load_file
 
 from esc_cli.base.device import torch_threads
-from esc_cli.base.seeding import EXAMPLE_EXPLORE, EXAMPLE_RESET, seed_rng
-from esc_cli.downstream.evaluation import env_seed
+from esc_cli.base.seeding import EXAMPLE_EXPLORE, EXAMPLE_RESET, seed_rng, stream_seed
 from esc_cli.envs import TaskEnv
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -97,7 +96,7 @@ def play(runner, episodes: int, seed: int) -> list[dict]:
     per_seed = [{c: [] for c in cols} | {"success": []} for _ in range(n)]
     for j in range(episodes):
         envs = [TaskEnv(runner.spec) for _ in range(n)]
-        first = [env.reset(seed=env_seed(s, EXAMPLE_RESET, seed, j))
+        first = [env.reset(seed=stream_seed(s, EXAMPLE_RESET, seed, j))
                  for env, s in zip(envs, runner.seeds, strict=True)]
         obs = np.stack([view for view, _ in first])  # (N, 7, 7, 3)
         texts = [text for _, text in first]

@@ -32,8 +32,7 @@ import numpy as np
 import torch
 
 from esc_cli.base.device import torch_threads
-from esc_cli.base.seeding import EXAMPLE_RESET
-from esc_cli.downstream.evaluation import env_seed
+from esc_cli.base.seeding import EXAMPLE_RESET, stream_seed
 from esc_cli.envs import TaskEnv, resolve_task
 
 ACTIONS = ("left", "right", "forward", "pickup", "drop", "toggle")
@@ -55,7 +54,7 @@ def play(spec, episodes: int, policy, seed: int = 9) -> dict:
     rows = []
     for j in range(episodes):
         task = TaskEnv(spec)
-        view, text = task.reset(seed=env_seed(seed, EXAMPLE_RESET, j))
+        view, text = task.reset(seed=stream_seed(seed, EXAMPLE_RESET, j))
         env = task.env
         history, events = [], Counter()
         gap, carried, stuck_action = None, None, None

@@ -14,6 +14,7 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from esc_cli.base.device import torch_threads
+from esc_cli.base.stage import CHECKPOINT
 from esc_cli.cli import app
 from esc_cli.downstream import finetune as ft
 from esc_cli.downstream.pretrained import open_pretrained
@@ -381,7 +382,7 @@ def test_resume_continues_an_interrupted_run_exactly(tmp_path, tiny_set, method,
     out = tmp_path / "cut"
     with pytest.raises(KeyboardInterrupt):
         ft.finetune(config, tiny_set.path, out=out, quiet=True)
-    assert not out.exists() and (tmp_path / ".cut.partial" / ft.CHECKPOINT).is_file()
+    assert not out.exists() and (tmp_path / ".cut.partial" / CHECKPOINT).is_file()
     if method == "dqn":  # the CLI says how to go on, in one line, exit 130 (as for SIGINT)
         result = invoke("--task", "put-near", "--method", "dqn", "--steps", "600",
                         "--out", str(tmp_path / "cli"))
@@ -394,7 +395,7 @@ def test_resume_continues_an_interrupted_run_exactly(tmp_path, tiny_set, method,
     cut_weights, whole_weights = load_file(out / "model.safetensors"), load_file(
         whole.path / "model.safetensors")
     assert all(torch.equal(cut_weights[k], whole_weights[k]) for k in whole_weights)
-    assert not (out / ft.CHECKPOINT).exists()
+    assert not (out / CHECKPOINT).exists()
 
 
 # -- the evaluation policy (--eval-epsilon) --------------------------------------------------

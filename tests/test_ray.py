@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 
 from esc_cli.base import raysession
 from esc_cli.base.device import torch_threads
+from esc_cli.base.stage import CHECKPOINT
 from esc_cli.cli import app
 from esc_cli.downstream import finetune as ft
 from esc_cli.pretrain.collect import CollectConfig, collect
@@ -144,7 +145,7 @@ def test_a_killed_worker_is_retried_from_its_checkpoint(tmp_path, local_ray, loc
     out = tmp_path / "run"
     groups = tmp_path / ".run.partial" / raybackend.GROUPS_DIR
     attempts = groups / f"seeds-0-1.{raybackend.ATTEMPTS_FILE}"
-    checkpoint = groups / ".seeds-0-1.partial" / ft.CHECKPOINT
+    checkpoint = groups / ".seeds-0-1.partial" / CHECKPOINT
     killed = {}
 
     def kill_at_first_checkpoint():

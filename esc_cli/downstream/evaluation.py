@@ -1,7 +1,7 @@
 """Scoring a policy: K fresh evaluation episodes per seed, the same for every method.
 
 :func:`score_episodes` plays each seed's K episodes of one evaluation round side by side:
-episode j of seed s in round r starts from the layout ``env_seed(s, 4, r, j)``, and the
+episode j of seed s in round r starts from the layout ``stream_seed(s, 4, r, j)``, and the
 epsilon-greedy coins and random actions come from the seed's own stream for the round,
 ``default_rng([s, 5, r])``, drawn for every episode at every step (ended or not). So a
 seed's score never depends on which other seeds are scored with it, and every method (and
@@ -17,13 +17,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from esc_cli.base.seeding import EVAL_EXPLORE, EVAL_RESET, seed_rng
+from esc_cli.base.seeding import EVAL_EXPLORE, EVAL_RESET, seed_rng, stream_seed
 from esc_cli.envs import TaskEnv, TaskSpec
 from esc_cli.pretrain.domains import N_ACTIONS, VIEW
-
-
-def env_seed(seed: int, *keys: int) -> int:
-    return int(np.random.SeedSequence([seed, *keys]).generate_state(1)[0])
 
 
 def eval_steps(steps: int, every: int) -> list[int]:
@@ -45,7 +41,7 @@ def score_episodes(seeds: list[int], envs: list[list[TaskEnv]], round_: int, eps
     texts = [[""] * k for _ in range(n)]
     for i, s in enumerate(seeds):
         for j, env in enumerate(envs[i]):
-            obs[i, j], texts[i][j] = env.reset(seed=env_seed(s, EVAL_RESET, round_, j))
+            obs[i, j], texts[i][j] = env.reset(seed=stream_seed(s, EVAL_RESET, round_, j))
     active = np.ones((n, k), bool)
     success = np.zeros((n, k))
     returns = np.zeros((n, k))

@@ -28,8 +28,6 @@ method's networks, batch, targets and update), :mod:`esc_cli.downstream.evaluati
 from __future__ import annotations
 
 import csv
-import json
-import os
 import time
 from pathlib import Path
 
@@ -38,10 +36,9 @@ import torch
 from safetensors.torch import save_file
 
 from esc_cli.base.artifacts import Artifact, EscError
-from esc_cli.base.console import console, progress
+from esc_cli.base.console import console
 from esc_cli.base.device import torch_threads
-from esc_cli.base.stage import save_checkpoint
-from esc_cli.base.tblog import ScalarLog
+from esc_cli.base.stage import Stage
 from esc_cli.base.writer import ArtifactWriter
 from esc_cli.downstream.evaluation import eval_steps, random_curve_rows
 from esc_cli.downstream.pretrained import Pretrained, open_pretrained
@@ -56,9 +53,6 @@ from esc_cli.downstream.runlog import RunLog
 from esc_cli.downstream.runner import Runner, curve_rows
 from esc_cli.envs import TaskSpec, resolve_task
 from esc_cli.methods.registry import get_method, make_hyper
-
-CHECKPOINT = "checkpoint.pt"
-PROGRESS = "progress.json"  # beside the checkpoint: {"step": N, "steps": total}
 
 
 def train(runner: Runner, on_eval=None, on_step=None, on_checkpoint=None
@@ -164,25 +158,18 @@ def _run_random(config: FinetuneConfig, spec: TaskSpec, writer: ArtifactWriter,
     """``random``: the uniform policy scored in the rounds of a ``--steps`` run (no training,
     no network, no checkpoint: it takes minutes)."""
     seeds = [config.seed + i for i in range(config.seeds)]
-    writer.begin()
+    stage = Stage(writer, "finetune random", config.steps, quiet=quiet, tensorboard=False)
+    stage.begin(resume=False)
     t0 = time.perf_counter()
-    try:
-        with progress(quiet) as bar:
-            task = bar.add_task("finetune random", total=config.steps,
-                                status=f"{config.seeds} seeds, uniform over the 6 actions")
-
-            def on_eval(step: int, success: np.ndarray) -> None:
-                bar.update(task, completed=step, status=f"success {np.mean(success):.2f}")
-
-            rows = random_curve_rows(spec, seeds, config.steps, config.eval_every,
-                                     config.eval_episodes, on_eval)
-    except BaseException:
-        writer.abandon()
-        raise
+    with stage.running(0, f"{config.seeds} seeds, uniform over the 6 actions"):
+        rows = random_curve_rows(spec, seeds, config.steps, config.eval_every,
+                                 config.eval_episodes,
+                                 lambda step, success: stage.show(
+                                     step, f"success {np.mean(success):.2f}"))
     seconds = time.perf_counter() - t0
     metrics = {"seconds": round(seconds, 3), "eval_seconds": round(seconds, 3),
                "env_steps": 0}
-    return commit_run(writer, rows, None, seeds, metrics)
+    return commit_run(writer, rows, None, seeds, metrics, commit=stage.commit)
 
 
 def prepare_run(config: FinetuneConfig, set_path: Path | None, out: Path | None, force: bool,
@@ -205,10 +192,12 @@ def prepare_run(config: FinetuneConfig, set_path: Path | None, out: Path | None,
 
 
 def commit_run(writer: ArtifactWriter, rows: list[tuple], weights: dict[str, torch.Tensor],
-               seeds: list[int], metrics: dict, extra_rows: dict | None = None) -> Artifact:
+               seeds: list[int], metrics: dict, extra_rows: dict | None = None,
+               commit=None) -> Artifact:
     """Write ``curves.csv`` (and each further epsilon's ``curves-eps<e>.csv``) and, unless
     ``weights`` is None (``random`` has none), ``model.safetensors`` into the partial
-    directory, then the manifest: the run is complete."""
+    directory, then the manifest (``commit``: the writer's, or the stage's, which first
+    drops the checkpoint): the run is complete."""
     partial, config = writer.partial, writer.config
     epsilons = run_epsilons(config)
     curves = {epsilons[0]: rows, **(extra_rows or {})}
@@ -229,72 +218,41 @@ def commit_run(writer: ArtifactWriter, rows: list[tuple], weights: dict[str, tor
         final = [sr for _, step, sr, _ in eps_rows if step == config["steps"]]
         metrics[f"final_success_mean_eps{eps:g}"] = round(float(np.mean(final)), 6)
     writer.metrics = metrics
-    return writer.commit()
-
-
-def save_progress(partial: Path, step: int, steps: int) -> None:
-    """The step the partial run's checkpoint holds, for ``esc study status`` (a small file,
-    so reading it does not load the checkpoint)."""
-    tmp = partial / (PROGRESS + ".tmp")
-    tmp.write_text(json.dumps({"step": step, "steps": steps}))
-    os.replace(tmp, partial / PROGRESS)
-
-
-def read_progress(partial: Path) -> int | None:
-    """The step a partial run can resume from, if it has written one."""
-    try:
-        return int(json.loads((partial / PROGRESS).read_text())["step"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
+    return (commit or writer.commit)()
 
 
 def _run(config: FinetuneConfig, spec: TaskSpec, hyper, pretrained: Pretrained,
          writer: ArtifactWriter, quiet: bool, resume: bool, on_progress=None,
          tensorboard: bool = True) -> tuple[Artifact, bool]:
+    """The run inside the stage skeleton (:class:`esc_cli.base.stage.Stage`): a checkpoint
+    after every evaluation but the last, resumed exactly by ``resume``."""
     runner = Runner(config, spec, hyper, pretrained)
-    can_resume = resume and writer.resumable() and not writer.force
-    partial = writer.begin()
-    checkpoint = partial / CHECKPOINT
-    if can_resume and checkpoint.is_file():
-        runner.restore(torch.load(checkpoint, weights_only=False))
-    else:
-        checkpoint.unlink(missing_ok=True)  # a stale one must not be resumed later
-        (partial / PROGRESS).unlink(missing_ok=True)
-    log = ScalarLog(partial, tensorboard, resume_step=runner.step)
-    run_log = RunLog(runner, log)
-    try:
-        with log, progress(quiet) as bar:
-            resumed = f", resumed at step {runner.step}" if runner.step else ""
-            task = bar.add_task(f"finetune {config.method}", total=config.steps,
-                                completed=runner.step, status=f"{config.seeds} seeds{resumed}")
-            latest = {"success": float(np.mean([r[2] for r in runner.rows[-config.seeds:]]))
-                      if runner.rows else None}
+    stage = Stage(writer, f"finetune {config.method}", config.steps, quiet=quiet,
+                  tensorboard=tensorboard, on_progress=on_progress)
+    saved = stage.begin(resume)
+    if saved is not None:
+        runner.restore(saved)
+    resumed = f", resumed at step {runner.step}" if runner.step else ""
+    with stage.running(runner.step, f"{config.seeds} seeds{resumed}"):
+        run_log = RunLog(runner, stage.log)
+        latest = {"success": float(np.mean([r[2] for r in runner.rows[-config.seeds:]]))
+                  if runner.rows else None}
 
-            def on_eval(step, success, returns):
-                latest["success"] = float(np.mean(success))
-                run_log.on_eval(step, success, returns)
+        def on_eval(step, success, returns):
+            latest["success"] = float(np.mean(success))
+            run_log.on_eval(step, success, returns)
 
-            def on_step(step, losses):
-                run_log.on_step(step, losses)
-                if step % 200 == 0 or step == config.steps:
-                    sr = latest["success"]
-                    text = f"success {sr:.2f}" if sr is not None else "success -"
-                    if "q_loss" in losses:
-                        text += f"  q_loss {losses['q_loss']:.4f}"
-                    bar.update(task, completed=step, status=text)
-                    if on_progress is not None:
-                        on_progress(step, text)
+        def on_step(step, losses):
+            run_log.on_step(step, losses)
+            if step % 200 == 0 or step == config.steps:
+                sr = latest["success"]
+                text = f"success {sr:.2f}" if sr is not None else "success -"
+                if "q_loss" in losses:
+                    text += f"  q_loss {losses['q_loss']:.4f}"
+                stage.show(step, text)
 
-            def on_checkpoint():
-                save_checkpoint(checkpoint, runner.checkpoint())
-                save_progress(partial, runner.step, config.steps)
-
-            rows, metrics = train(runner, on_eval, on_step, on_checkpoint)
+        rows, metrics = train(runner, on_eval, on_step,
+                              lambda: stage.save(runner.step, runner.checkpoint()))
         weights = runner.agent.weights()
-    except BaseException:
-        if not checkpoint.is_file():
-            writer.abandon()  # nothing worth resuming: leave nothing
-        raise  # a checkpoint stays in the partial directory for --resume
-    checkpoint.unlink(missing_ok=True)
-    (partial / PROGRESS).unlink(missing_ok=True)
-    return commit_run(writer, rows, weights, runner.seeds, metrics, runner.extra_rows), False
+    return commit_run(writer, rows, weights, runner.seeds, metrics, runner.extra_rows,
+                      commit=stage.commit), False

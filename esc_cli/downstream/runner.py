@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from esc_cli.downstream.evaluation import env_seed, score_episodes
+from esc_cli.base.seeding import ENV_RESET, EXPLORE, REPLAY_SAMPLE, seed_rng, stream_seed
+from esc_cli.downstream.evaluation import score_episodes
 from esc_cli.downstream.pretrained import Pretrained
 from esc_cli.downstream.runconfig import FinetuneConfig
 from esc_cli.envs import TaskEnv, TaskSpec
@@ -20,10 +21,6 @@ from esc_cli.rl.replay import Replay
 from esc_cli.rl.schedules import epsilon
 from esc_cli.rl.tables import ViewTable, sf_projector
 from esc_cli.rl.text import TextTable
-
-
-def seed_rng(seed: int, stream: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([seed, stream]))
 
 
 class Runner:
@@ -55,12 +52,12 @@ class Runner:
         self.replay = Replay(n, min(hyper.buffer_size, config.steps),
                              returns=self.learns_returns)
         # each seed's own streams: exploration coins and random actions, replay sampling
-        explore_rngs = [seed_rng(s, 1) for s in self.seeds]
+        explore_rngs = [seed_rng(s, EXPLORE) for s in self.seeds]
         self.coin = np.stack([r.random(config.steps) for r in explore_rngs])  # (N, steps)
         self.random_action = np.stack([r.integers(0, N_ACTIONS, config.steps)
                                        for r in explore_rngs])  # (N, steps)
-        self.sample_rngs = [seed_rng(s, 2) for s in self.seeds]
-        first = [env.reset(seed=env_seed(s, 3)) for env, s in zip(self.envs, self.seeds,
+        self.sample_rngs = [seed_rng(s, REPLAY_SAMPLE) for s in self.seeds]
+        first = [env.reset(seed=stream_seed(s, ENV_RESET)) for env, s in zip(self.envs, self.seeds,
                                                                  strict=True)]
         self.obs = np.stack([view for view, _ in first])  # (N, 7, 7, 3)
         self.text = [text for _, text in first]

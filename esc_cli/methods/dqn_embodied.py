@@ -26,6 +26,7 @@ import torch
 
 from esc_cli.base.artifacts import EscError
 from esc_cli.base.configfields import added
+from esc_cli.base.seeding import V_PROJ_INIT
 from esc_cli.methods.core import Setup, check_choice
 from esc_cli.methods.dqn import DQN, DQNHyper, bootstrap_value, dqn_target
 from esc_cli.pretrain.domains import N_ACTIONS
@@ -36,7 +37,6 @@ from esc_cli.rl.tables import sf_projector
 V_INPUTS = ("prototype", "psi")
 V_ROLES = ("bootstrap", "shaping", "none")
 V_TARGETS = ("bootstrap", "return")  # what V_proj regresses onto (return: v_role=shaping only)
-V_PROJ_STREAM = 7_919_000  # V_proj's init seeds: seed + this, a stream of its own per seed
 
 
 @dataclass(frozen=True)
@@ -144,7 +144,7 @@ class DQNEmbodied(DQN):
         super().__init__(hyper, setup)
         self.prototypes = setup.pretrained.projection.prototypes  # (K, d)
         d = self.prototypes.shape[1]  # psi has the prototypes' size
-        v_seeds = [s + V_PROJ_STREAM for s in setup.seeds]
+        v_seeds = [s + V_PROJ_INIT for s in setup.seeds]  # a stream of its own per seed
         self.v = BatchedMLP(len(setup.seeds), [d, *hyper.v_hidden, 1], v_seeds, setup.precision)
         self.v_target = copy.deepcopy(self.v)
         self.v_opt = torch.optim.Adam(self.v.parameters(), lr=hyper.v_learning_rate, fused=True)

@@ -39,8 +39,9 @@ from esc_cli.base.artifacts import (
 from esc_cli.base.console import console
 from esc_cli.base.keep import keep_curves
 from esc_cli.base.raysession import check_backend, import_ray
+from esc_cli.base.stage import read_progress
 from esc_cli.base.writelock import holder
-from esc_cli.downstream.finetune import prepare_run, read_progress
+from esc_cli.downstream.finetune import prepare_run
 from esc_cli.methods.registry import get_method
 from esc_cli.runners.scheduler import Job, run_local, run_ray
 from esc_cli.runners.studyfile import Cell, Study, picks
