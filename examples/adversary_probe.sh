@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 23, item 7: does the domain adversary lower the domain probe on psi? At the small
+# Fidelity: does the domain adversary lower the domain probe on psi? At the small
 # measurement scale (10 domains x 5k samples, VAE 2k steps, SF 3k steps), 3 SF seeds at each
 # lambda_u in {0, 1, 10}; prints one line per run: lambda_u, seed, the fresh probe on psi and
 # on phi, the adversary's own held-out accuracy and its last training batch's (chance = 1/10).

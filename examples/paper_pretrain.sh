@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The paper-scale pre-training (issue 11): the `paper` row of SCALES, stage by stage, each
+# The paper-scale pre-training: the `paper` row of SCALES, stage by stage, each
 # under /usr/bin/time -v so the README's scale table gets measured wall time and peak memory.
 # Same configs as `esc pipeline --scale paper`, so the pipeline reuses these artifacts.
 # Every stage resumes: run the script again after an interrupt and it goes on.

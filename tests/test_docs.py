@@ -1,9 +1,13 @@
 """Docs that cannot rot: every `esc ...` line in a fenced bash block of README.md and
-docs/**/*.md names a subcommand that exists and only flags it accepts, and every relative
-link and image path points at a file that is there. Nothing is run."""
+docs/**/*.md names a subcommand that exists and only flags it accepts, every relative
+link and image path points at a file that is there, each method's page shows its
+dataclass's parameters as examples/method_pages.py writes them, docs/ holds prose and
+figures only, and no page, study file or module speaks of how esc was made ("issue N",
+"sitting", "session", the design note outside the repository). Nothing is run."""
 
 from __future__ import annotations
 
+import importlib.util
 import re
 import shlex
 from pathlib import Path
@@ -139,3 +143,86 @@ def test_every_relative_link_and_image_exists():
             if file and not (path.parent / file).exists():
                 missing.append(f"{path.relative_to(ROOT)}: {target}")
     assert not missing, "\n".join(missing)
+
+
+# -- words of the tool, not of the work that built it ------------------------------------
+# "issue 22", "sitting", "session" and the design note outside the repository speak of how
+# esc was made; the guide, the study files and the code speak of the tool. Matched as words,
+# case-insensitive: `raysession` and `ray_session` are names, not the word.
+BANNED = re.compile(r"\bissue\s*#?\d+|\bsittings?\b|\bsessions?\b|\bDESIGN\.md\b", re.I)
+WORD_TREES = ("README.md", "docs", "studies", "examples", "benchmarks", "esc_cli")
+TEXT_SUFFIXES = {".md", ".py", ".toml", ".sh", ".txt", ".cfg", ".json"}
+
+
+def worded_files() -> list[Path]:
+    files = []
+    for tree in WORD_TREES:
+        path = ROOT / tree
+        found = [path] if path.is_file() else sorted(path.rglob("*"))
+        files += [f for f in found if f.is_file() and f.suffix in TEXT_SUFFIXES
+                  and "__pycache__" not in f.parts]
+    return files
+
+
+def banned_words(text: str) -> list[str]:
+    return [m.group(0) for m in BANNED.finditer(text)]
+
+
+def test_the_guide_and_the_code_speak_of_the_tool_not_of_its_making():
+    found = [f"{path.relative_to(ROOT)}:{n}: {word!r}"
+             for path in worded_files()
+             for n, line in enumerate(path.read_text().splitlines(), 1)
+             for word in banned_words(line)]
+    assert not found, "\n".join(found)
+
+
+@pytest.mark.parametrize("line,words", [
+    ("the screen of issue 22 chose it", ["issue 22"]),
+    ("(Issue #23's goal)", ["Issue #23"]),
+    ("fits in one sitting; two sittings", ["sitting", "sittings"]),
+    ("this Session's rerun, as DESIGN.md says", ["Session", "DESIGN.md"]),
+    ("base/raysession.py's ray_session joins Ray", []),
+    ("an issue with the set; sessile", []),
+])
+def test_the_banned_words_are_words(line, words):
+    assert banned_words(line) == words
+
+
+def test_the_docs_hold_prose_and_the_figures_it_shows():
+    # results (runs, reports, their data) live under results/<study>/, not in the guide
+    stray = [str(p.relative_to(ROOT)) for p in sorted((ROOT / "docs").rglob("*"))
+             if p.is_file() and p.suffix not in {".md", ".png", ".svg"}]
+    assert not stray, "\n".join(stray)
+
+
+# -- the method pages' parameters tables ------------------------------------------------
+def method_pages():
+    spec = importlib.util.spec_from_file_location("method_pages",
+                                                  ROOT / "examples" / "method_pages.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_every_method_has_a_page_whose_table_is_its_dataclass():
+    pages = method_pages().pages()  # refuses a page without its parameters block
+    stale = [path.name for path, text in pages.items() if path.read_text() != text]
+    assert not stale, f"run python examples/method_pages.py: {stale} are out of date"
+    for path, text in pages.items():
+        assert "## Example" in text and "esc finetune" in text and "## Results" in text, path
+
+
+def test_a_method_page_table_lists_every_field_with_its_default():
+    module = method_pages()
+    table = module.table("dqn-embodied")
+    assert "| `v_target` | `bootstrap` | `EmbodiedHyper` | (ours) what V_proj" in table
+    assert "| `hidden` | `256,256` | `DQNHyper` |" in table and "| `double` | `false` |" in table
+    assert "no hyperparameters" in module.table("random")
+    with pytest.raises(SystemExit, match="parameters"):
+        module.rewrite("a page without its block", table)
+
+
+def test_the_readme_is_a_front_page():
+    # SB3's front page: what esc is, the two commands, the answer, the guide's links, citing;
+    # everything measured lives in docs/ and results/
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 150

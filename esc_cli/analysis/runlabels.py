@@ -25,7 +25,7 @@ PROTOCOL_OPTIONS = {name: getattr(EmbodiedHyper(), name) for name in (
     "n_step", "double", "loss", "max_grad_norm", "obs_encoding", "learning_starts",
     "hidden", "learning_rate", "batch_size", "train_frequency", "buffer_size",
     "target_network_frequency", "exploration_fraction")}
-# The variants of ours (issue 23), labelled like the ablations and marked "ours" in reports.
+# The variants of ours, labelled like the ablations and marked "ours" in reports.
 VARIANTS = {name: getattr(EmbodiedHyper(), name) for name in VARIANT_FIELDS}
 OURS = (*ABLATIONS, *VARIANTS)
 # Run config keys that define the task: runs must agree on every one of them that is present

@@ -1,4 +1,4 @@
 """The base: artifacts (ids, manifests, atomic writers, verify), zarr reading, the console,
-signals, Ray sessions, TensorBoard logs, `esc ls`, kept runs. Imports nothing of esc but
+signals, Ray for one command, TensorBoard logs, `esc ls`, kept runs. Imports nothing of esc but
 itself.
 """

@@ -7,8 +7,8 @@ values in its config (so its id follows the values, never the name) and the name
 manifest's ``runtime``. An option given explicitly (``--hp``, ``--eval-epsilon``) wins over
 the protocol's value. ``random`` takes only the evaluation part (it has no network).
 
-``paper`` is DESIGN.md's first protocol: greedy, one-step, MSE, raw views. ``field`` is the
-one issue 22's screen chose on dqn (docs/protocol/README.md): scored at epsilon 0.05, as
+``paper`` is the first protocol: greedy, one-step, MSE, raw views. ``field`` is the
+one the protocol screen chose on dqn (docs/protocol/README.md): scored at epsilon 0.05, as
 Nature DQN and CleanRL evaluate, with 3-step returns and Double DQN; the rest as ``paper``.
 """
 
@@ -32,9 +32,9 @@ PAPER_HYPER = {"n_step": 1, "double": False, "loss": "mse", "max_grad_norm": 0.0
                "obs_encoding": "raw", "learning_starts": 1000}
 PROTOCOLS = {
     "paper": Protocol("paper", (0.0,), PAPER_HYPER,
-                      "DESIGN.md's first protocol: greedy evaluation, 1-step MSE on raw views"),
+                      "the first protocol: greedy evaluation, 1-step MSE on raw views"),
     "field": Protocol("field", (0.05,), {**PAPER_HYPER, "n_step": 3, "double": True},
-                      "issue 22's screen on dqn: evaluation at epsilon 0.05, 3-step returns, "
+                      "chosen on dqn by the screen: evaluation at epsilon 0.05, 3-step returns, "
                       "Double DQN"),
 }
 

@@ -73,7 +73,7 @@ def _group_name(first: int, count: int) -> str:
 
 
 def _train_group(config, set_path: str | None, out: str, key: str, board,
-                 tensorboard: bool, session: str) -> str:
+                 tensorboard: bool, command_id: str) -> str:
     """A Ray task: one group's seeds trained side by side, committed as a run at ``out``;
     a retry resumes from the group's last checkpoint."""
     from esc_cli.downstream.finetune import finetune
@@ -83,7 +83,7 @@ def _train_group(config, set_path: str | None, out: str, key: str, board,
     need(Path(out).parent)
     with open(Path(out).parent / f"{Path(out).name}.{ATTEMPTS_FILE}", "a") as file:
         file.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
-                               "time": time.time(), "session": session}) + "\n")
+                               "time": time.time(), "command": command_id}) + "\n")
     finetune(config, set_path=Path(set_path) if set_path else None, out=Path(out), quiet=True,
              threads=1, resume=True, tensorboard=tensorboard,
              on_progress=lambda step, _text: board.report.remote(key, step))
@@ -98,7 +98,7 @@ def attempts(group_out: Path) -> list[dict]:
 
 
 def merge_groups(writer, config, groups: list[Path], seconds: float, per_task: int,
-                 address: str | None, session: str) -> Artifact:
+                 address: str | None, command_id: str) -> Artifact:
     """One run artifact from the groups' runs: curves and stacked weights in seed order."""
     from esc_cli.downstream.finetune import commit_run, curves_file, read_curves, run_epsilons
 
@@ -117,7 +117,7 @@ def merge_groups(writer, config, groups: list[Path], seconds: float, per_task: i
     # retries: Ray's, after a worker died, in this command; attempts: all, earlier commands'
     # (a driver stopped and resumed with --resume) included
     tries = {path.name: attempts(path) for path in groups}
-    retries = {name: max(0, sum(a.get("session") == session for a in found) - 1)
+    retries = {name: max(0, sum(a.get("command") == command_id for a in found) - 1)
                for name, found in tries.items()}
     weight = np.array([run.config["seeds"] for run in runs], dtype=float)
     losses = {k: round(float(np.average([run.metrics[k] for run in runs], weights=weight)), 6)
@@ -177,7 +177,7 @@ def finetune_runs(jobs: list[tuple], seeds_per_task: int = 16, resume: bool = Fa
         board = ray.remote(num_cpus=0)(ProgressBoard).options(scheduling_strategy=here).remote()
         task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(_train_group)
         refs, groups, bars, totals = {}, {}, {}, {}
-        session = uuid.uuid4().hex  # tells this command's attempts from an earlier one's
+        command_id = uuid.uuid4().hex  # tells this command's attempts from an earlier one's
         start = time.perf_counter()
         for index, config, set_path, writer in prepared:
             can_resume = resume and writer.resumable() and not writer.force
@@ -194,7 +194,7 @@ def finetune_runs(jobs: list[tuple], seeds_per_task: int = 16, resume: bool = Fa
                 sub = replace(config, seed=first, seeds=count)
                 path = str(Path(set_path).resolve()) if set_path is not None else None
                 refs[task.remote(sub, path, str(out), key, board, tensorboard,
-                                 session)] = (index, key)
+                                 command_id)] = (index, key)
             bars[index] = bar.add_task(f"finetune {config.method}", total=config.steps,
                                        status=f"0/{len(groups[index])} groups")
         done = {index: 0 for index, *_ in prepared}
@@ -218,5 +218,5 @@ def finetune_runs(jobs: list[tuple], seeds_per_task: int = 16, resume: bool = Fa
         seconds = time.perf_counter() - start
         for index, config, _set_path, writer in prepared:
             results[index] = (merge_groups(writer, config, groups[index], seconds,
-                                           seeds_per_task, address, session), False)
+                                           seeds_per_task, address, command_id), False)
     return [results[i] for i in range(len(jobs))]

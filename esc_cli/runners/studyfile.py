@@ -45,7 +45,7 @@ lineage without loading anything: the same file gives the same ids on any machin
 
 ``shards = K`` (default 1) lets a (task, arm) of S seeds be trained as K runs of S / K
 consecutive seeds each (its *shards*, ``seeds-A-B`` under the cell's directories), so a run
-too long for one sitting is done in pieces that each fit. A seed's curve does not depend
+too long to finish at once is done in pieces that each do. A seed's curve does not depend
 on which seeds train beside it, and ``esc eval`` pools runs of one config on disjoint seeds,
 so the cell's report is the same experiment either way. The cell is complete when its whole
 run is there (one run of S seeds: the layout of ``shards = 1``, so adding ``shards`` to an
