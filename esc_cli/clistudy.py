@@ -21,7 +21,7 @@ from esc_cli.clicommon import (
 study_app = typer.Typer(help="A comparison (tasks × arms × seeds) declared in one TOML file: "
                         "run what is missing, see its state, report it.",
                         no_args_is_help=True)
-StudyFile = Annotated[Path, typer.Argument(help="A study file (TOML; see the README, "
+StudyFile = Annotated[Path, typer.Argument(help="A study file (TOML; see docs/studies.md, "
                                            "\"Studies\").", show_default=False)]
 Only = Annotated[list[str] | None, typer.Option(
     help="Only this run, TASK/ARM (repeatable; shell patterns: goal/*).", show_default=False)]

@@ -40,7 +40,7 @@ PROTOCOLS = {
 
 
 DEFAULT_PROTOCOL = "field"  # finetune's (and a study's) protocol when none is named:
-# the one under which dqn is ahead of random on all three tasks at 16 seeds (README)
+# the one under which dqn is ahead of random on all three tasks at 16 seeds (docs/results/)
 
 
 def get_protocol(name: str) -> Protocol:

@@ -38,7 +38,7 @@ class FinetuneConfig:
                                                  "100).")
     # overrides of the method's defaults, given as --hp NAME=VALUE
     hyper: dict = option(
-        help="Override a hyperparameter, NAME=VALUE (repeatable; see the README).",
+        help="Override a hyperparameter, NAME=VALUE (repeatable; see docs/methods/).",
         default_factory=dict, flag="--hp", cli_type=list[str] | None, cli_default=None)
     # the networks' matmuls (esc_cli.rl.qnets)
     precision: str = option(
@@ -53,7 +53,7 @@ class FinetuneConfig:
     # the --protocol name the options were expanded from: recorded in the manifest's
     # runtime, not in the config (the id follows the values, not the name)
     protocol: str | None = option(
-        None, "A named protocol (paper, field: see the README) for the evaluation epsilon and "
+        None, "A named protocol (paper, field: docs/protocol/) for the evaluation epsilon and "
               "the DQN options; --hp and --eval-epsilon given explicitly win. Default: field.",
         show_default=False)
 

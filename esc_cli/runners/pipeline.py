@@ -81,7 +81,7 @@ SCALES: dict[str, Scale] = {
         study="pipeline-small",
     ),
     # paper: Sec. 4-5 of the paper: 150 domains x 1M samples, K = 10,000; its study: 100
-    # seeds x 300k steps, success every 10k steps. The README states the time and disk.
+    # seeds x 300k steps, success every 10k steps. docs/pipeline.md states the time and disk.
     "paper": Scale(
         collect=CollectConfig(domains=150, samples_per_domain=1_000_000, episode_length=100),
         vae=VAEConfig(steps=100_000),

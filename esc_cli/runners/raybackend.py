@@ -14,7 +14,7 @@ to it in order). Every domain has its own seeds, so the arrays are byte-identica
 finetune: a run's seeds are cut into groups of ``--seeds-per-task``; each group is a Ray task
 that trains its seeds side by side as ``--backend local`` does and commits a run of its own
 under ``.<run>.partial/groups/``, checkpointing after every evaluation. Seeds are independent
-(README, "Independence tolerance"), so the merged run, with the local run's id, has the
+(docs/finetune.md, "Independence tolerance"), so the merged run, with the local run's id, has the
 local run's curves. Ray retries a group whose worker died; the retry resumes from the
 group's last checkpoint, and the manifest counts the attempts. A killed driver leaves only
 partial directories; the same command with ``--resume`` goes on.
