@@ -198,6 +198,15 @@ def test_report_files_hold_the_known_numbers(tmp_path, runs):
     assert er["final_success"] == 0.75 and er["auc"] == 0.375 and er["iqm"] == 0.75
     assert 0.5 <= er["ci_low"] <= 0.625 and 0.875 <= er["ci_high"] <= 1.0
     assert er["steps_to_threshold"] == 30_000
+    # dqn's final mean is 0.25, half its steps 20k: dqn-embodied and dqn-vae always reach it
+    # by then, dqn-no-text never; er's 4 seeds are 0 or 0.5 at 20k, so a resample reaches
+    # 0.25 with at least 2 of 4 draws at 0.5: P = 11/16
+    assert "p_reach" not in methods["dqn"]
+    assert ours["steps_to_dqn_final"] == 10_000 and ours["p_reach"] == 1.0
+    assert methods["dqn-vae"]["p_reach"] == 1.0 and methods["dqn-no-text"]["p_reach"] == 0.0
+    assert methods["dqn-no-text"]["steps_to_dqn_final"] is None
+    assert er["steps_to_dqn_final"] == 20_000 and er["p_reach"] == pytest.approx(11 / 16, abs=0.05)
+    assert "P(reach)" in (out / "summary.md").read_text()
     pi = ours["prob_improvement"]
     assert (pi["dqn"]["value"], pi["dqn-vae"]["value"], pi["er"]["value"]) == (1.0, 0.0, 0.5)
     assert pi["er"]["ci_low"] < 0.5 < pi["er"]["ci_high"]

@@ -42,8 +42,8 @@ from esc_cli.analysis.verdicts import compare, comparisons, on_the_floor
 from esc_cli.base.artifacts import Artifact, EscError
 from esc_cli.base.console import console
 from esc_cli.base.writer import ArtifactWriter
+from esc_cli.methods.registry import BASELINE, RANDOM
 from esc_cli.methods.registry import PAPER_METHOD as METHOD
-from esc_cli.methods.registry import RANDOM
 
 CURVE_COLUMNS = ("method", "step", "mean", "ci_low", "ci_high", "seeds")
 FILES = ("curves.png", "profiles.png", "curves.csv", "summary.json", "summary.md")
@@ -191,12 +191,33 @@ def read_summary(report: Artifact) -> dict:
     return json.loads((report.path / "summary.json").read_text())
 
 
+def against_dqn_reach(methods: dict[str, MethodCurves], summaries: dict, config: EvalConfig
+                      ) -> None:
+    """Each learning method's ``steps_to_dqn_final`` (the first evaluation where its mean
+    success reaches dqn's final mean) and ``p_reach`` (the share of seed resamples of both in
+    which that happens by half of dqn's steps), written into its summary; nothing without
+    dqn."""
+    if BASELINE not in methods:
+        return
+    dqn = methods[BASELINE]
+    final, half = summaries[BASELINE]["final_success"], summaries[BASELINE]["final_step"] / 2
+    for name, curves in methods.items():
+        if name in (BASELINE, RANDOM):
+            continue
+        summaries[name]["steps_to_dqn_final"] = steps_to_threshold(
+            curves.steps, curves.success.mean(axis=0), final)
+        summaries[name]["p_reach"] = stats.p_reach(
+            curves.success, dqn.success, curves.steps, config.bootstrap_samples,
+            method_rng(config.seed, f"{name}>{BASELINE}:reach"), by=half)
+
+
 def summarize(task: str, methods: dict[str, MethodCurves], config: EvalConfig) -> dict:
     """summary.json: each method's numbers, the verdicts, the claims and the runs' CPUs."""
     method_summaries = {m: summarize_method(c, config) for m, c in methods.items()}
     if METHOD in method_summaries:
         method_summaries[METHOD]["prob_improvement"] = improvement(methods, config)
     against_random(methods, method_summaries, config)
+    against_dqn_reach(methods, method_summaries, config)
     runs = [run for curves in methods.values() for run in curves.runs]
     scored = {eval_epsilon(run, config.eval_epsilon) for run in runs} - {None}
     summary = {

@@ -20,8 +20,8 @@ def markdown_table(summary: dict) -> str:
     threshold = summary.get("threshold")
     rows = [
         f"| method | seeds | final success | {pct}% CI | IQM | IQM {pct}% CI | AUC "
-        f"| AUC {pct}% CI | steps to {threshold} |",
-        "|---|---:|---:|---|---:|---|---:|---|---:|",
+        f"| AUC {pct}% CI | steps to {threshold} | reaches dqn's final | P(reach) |",
+        "|---|---:|---:|---|---:|---|---:|---|---:|---:|---:|",
     ]
     for method, s in summary["methods"].items():
         reached = "never" if s["steps_to_threshold"] is None else f"{s['steps_to_threshold']:,}"
@@ -29,9 +29,20 @@ def markdown_table(summary: dict) -> str:
             f"| {shown(method)} | {s['seeds']} | {s['final_success']:.3f} "
             f"| {_interval(s['ci_low'], s['ci_high'])} | {s['iqm']:.3f} "
             f"| {_interval(s['iqm_ci_low'], s['iqm_ci_high'])} | {s['auc']:.3f} "
-            f"| {_interval(s['auc_ci_low'], s['auc_ci_high'])} | {reached} |"
+            f"| {_interval(s['auc_ci_low'], s['auc_ci_high'])} | {reached} "
+            f"| {_reach_step(s)} | {_reach_p(s)} |"
         )
     return "\n".join(rows)
+
+
+def _reach_step(s: dict) -> str:
+    if "steps_to_dqn_final" not in s:
+        return "-"
+    return "never" if s["steps_to_dqn_final"] is None else f"{s['steps_to_dqn_final']:,}"
+
+
+def _reach_p(s: dict) -> str:
+    return f"{s['p_reach']:.2f}" if "p_reach" in s else "-"
 
 
 def comparison_sentences(summary: dict) -> list[str]:

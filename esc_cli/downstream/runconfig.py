@@ -10,7 +10,7 @@ from esc_cli.base.artifacts import EscError
 from esc_cli.base.options import option
 from esc_cli.envs import TaskSpec
 from esc_cli.methods.core import hyper_config
-from esc_cli.methods.registry import get_method
+from esc_cli.methods.registry import METHODS, get_method
 from esc_cli.rl.qnets import PRECISIONS
 from esc_cli.rl.text import TEXT_DIM
 
@@ -24,8 +24,7 @@ class FinetuneConfig:
 
     task: str = option(help="goal, pickup-grey-box, put-near, or a registered MiniGrid/BabyAI "
                             "id.")
-    method: str = option(help="dqn-embodied, dqn, er, dqn-vae, dqn-no-text, or random (the "
-                              "uniform policy).")
+    method: str = option(help=f"{', '.join(METHODS)} (esc_cli/methods/, docs/methods/).")
     seeds: int = option(1, "Independent runs, trained side by side.")
     steps: int = option(150_000, "Env steps per seed.")
     eval_every: int = option(10_000, "Env steps between greedy evaluations.")

@@ -31,7 +31,6 @@ from esc_cli.analysis.report import (
     load_runs,
     method_rng,
     read_summary,
-    steps_to_threshold,
 )
 from esc_cli.analysis.reportplots import colour_of
 from esc_cli.analysis.runlabels import CONFIDENCE, method_sort_key, shown
@@ -97,18 +96,12 @@ def _arm(cell, label: str, summary: dict, methods: dict, config: EvalConfig) -> 
     arm = {"method": cell.config.method, "label": label, "seeds": s["seeds"],
            **{k: s[k] for k in NUMBERS}}
     if label != BASELINE and BASELINE in methods and cell.config.method != RANDOM:
-        dqn = summary["methods"][BASELINE]
         (arm["vs_dqn"], arm["vs_dqn_prob_improvement"], arm["auc_vs_dqn"],
          arm["auc_vs_dqn_prob_improvement"]) = _pairwise(label, BASELINE, summary, methods,
                                                          config)
-        # the first evaluation where the arm's mean success reaches dqn's final mean
-        arm["steps_to_dqn_final"] = steps_to_threshold(
-            methods[label].steps, methods[label].success.mean(axis=0), dqn["final_success"])
-        # the same over seed resamples of both arms: P(reach by half of dqn's steps)
-        arm["p_reach"] = stats.p_reach(methods[label].success, methods[BASELINE].success,
-                                       methods[label].steps, config.bootstrap_samples,
-                                       method_rng(config.seed, f"{label}>{BASELINE}:reach"),
-                                       by=dqn["final_step"] / 2)
+        # the first evaluation where the arm's mean success reaches dqn's final mean, and
+        # the share of seed resamples in which it does by half of dqn's steps (eval's)
+        arm["steps_to_dqn_final"], arm["p_reach"] = s["steps_to_dqn_final"], s["p_reach"]
         arm["pays_off"] = pays_off(arm["auc_vs_dqn"], arm["vs_dqn"], arm["p_reach"])
     if "vs_random" in s:
         arm["vs_random"] = s["vs_random"]
