@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from esc_cli.downstream.tables import ViewTable, sf_projector
 
 from esc_cli.analysis import diagnose as dg
 from esc_cli.base.artifacts import open_artifact
@@ -28,6 +27,7 @@ from esc_cli.pretrain.domains import N_ACTIONS
 from esc_cli.pretrain.embodied_set import load_set
 from esc_cli.pretrain.projection import Projection
 from esc_cli.pretrain.sf import load_sf
+from esc_cli.rl.tables import ViewTable, sf_projector
 
 BUDGET_S = 180.0
 

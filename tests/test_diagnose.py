@@ -8,7 +8,6 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from esc_cli.downstream.tables import ViewTable, sf_projector
 from safetensors.torch import save_file
 from typer.testing import CliRunner
 
@@ -22,6 +21,7 @@ from esc_cli.envs import resolve_task
 from esc_cli.pretrain.embodied_set import SET_FILE
 from esc_cli.pretrain.projection import Projection
 from esc_cli.pretrain.sf import load_sf
+from esc_cli.rl.tables import ViewTable, sf_projector
 
 SMALL = {"episodes": 20, "replay_episodes": 40, "max_episode_steps": 30}
 METRICS = ("pairs", "views", "prototypes_hit", "k", "pairs_per_prototype_median",

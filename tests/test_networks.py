@@ -16,7 +16,7 @@ def test_torch_threads_sets_threads_and_flushes_denormals_then_restores():
 
 
 def text_case(n=3, t=11, b=5, seed=0):
-    from esc_cli.downstream.qnets import BatchedMLP, TextInput
+    from esc_cli.rl.qnets import BatchedMLP, TextInput
 
     gen = torch.Generator().manual_seed(seed)
     table = torch.randn(t, 384, generator=gen)

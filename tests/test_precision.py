@@ -7,10 +7,10 @@ import copy
 import numpy as np
 import pytest
 import torch
-from esc_cli.downstream.qnets import BatchedMLP, per_seed_mse
 
 from esc_cli.base.device import torch_threads
 from esc_cli.downstream import finetune as ft
+from esc_cli.rl.qnets import BatchedMLP, per_seed_mse
 from tests.test_finetune import runner, small
 
 
