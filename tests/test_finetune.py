@@ -254,11 +254,11 @@ def test_er_buffer_holds_the_whole_pretraining_dataset(tiny_set, tiny_dataset, m
     monkeypatch.setattr(tables.PretrainData, "READ_ROWS", 512)  # read in 5 blocks: ids must agree
     r = runner(small("er", 2), tiny_set.path)
     group = open_dataset(tiny_dataset)
-    everything = r.pretrain.sample(torch.arange(len(r.pretrain))[None])  # (1, M) rows
+    everything = r.agent.pretrain.sample(torch.arange(len(r.agent.pretrain))[None])  # (1, M) rows
     assert torch.equal(everything["obs"][0], torch.from_numpy(group["obs"][:]))
     assert torch.equal(everything["next_obs"][0], torch.from_numpy(group["next_obs"][:]))
     assert torch.equal(everything["action"][0], torch.from_numpy(group["action"][:]).long())
-    assert len(r.pretrain.views) < len(r.pretrain)  # held as distinct views + row ids
+    assert len(r.agent.pretrain.views) < len(r.agent.pretrain)  # held as distinct views + row ids
     mission = "put the green key near the yellow ball"
     texts = {i: s for s, i in r.texts.index.items()}
     assert [texts[int(i)] for i in everything["text"][0]] == [
