@@ -165,3 +165,24 @@ def test_every_module_has_a_layer_and_imports_point_down():
               for other in sorted(imports_of(path, known))
               if other in placed and RANKS[placed[other]] > RANKS[placed[name]]]
     assert not upward, "imports pointing up the pipeline:\n" + "\n".join(upward)
+
+
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 400, 60
+LONG_REASON = "# long:"  # on a function's def line: one line on why it is not split
+
+
+def test_modules_and_functions_are_small():
+    """No module past 400 lines; no function past 60, unless its def line says why."""
+    too_long = []
+    for name, path in modules().items():
+        source = path.read_text()
+        lines = source.splitlines()
+        if len(lines) > MAX_MODULE_LINES:
+            too_long.append(f"{name}: {len(lines)} lines")
+        for node in ast.walk(ast.parse(source)):
+            if not isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                continue
+            length = node.end_lineno - node.lineno + 1
+            if length > MAX_FUNCTION_LINES and LONG_REASON not in lines[node.lineno - 1]:
+                too_long.append(f"{name}.{node.name}: {length} lines")
+    assert not too_long, "split along their seams:\n" + "\n".join(too_long)

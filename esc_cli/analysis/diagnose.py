@@ -263,6 +263,44 @@ def diagnose(config: DiagnoseConfig, set_path: Path, out: Path | None = None,
     return writer.commit(), False
 
 
+def _solve(tab, proto_groups, n_prototypes: int, metrics: dict, config: DiagnoseConfig, bar
+           ) -> tuple[dict, torch.Tensor]:
+    """Tabular Q-learning (the reference), the value shares explained by prototypes and by
+    pairs (into ``metrics``), and offline Algorithm 2 over the prototypes and its two
+    groupings of control; each solver by name, and the reference's transition values."""
+    solve = bar.add_task("tabular solvers", total=4, status="q-learning")
+    reference = tab.q_learning()
+    values = tab.transition_values(reference.q)  # (T,)
+    taken_proto = proto_groups.reshape(-1)[tab.pair]
+    metrics["value_r2_prototype"] = explained_share(values, taken_proto)
+    metrics["value_r2_pair"] = explained_share(values, tab.pair)
+    gen = torch.Generator().manual_seed(stream_seed(config.seed, OFFLINE, OFFLINE_INIT, 0))
+    n_random = metrics["prototypes_hit"]
+    groupings = {
+        "embodied": (proto_groups, n_prototypes),
+        "random_groups": (torch.randint(0, n_random, proto_groups.shape, generator=gen),
+                          n_random),
+        "identity": (torch.arange(tab.n_pairs).view(-1, N_ACTIONS), tab.n_pairs),
+    }
+    solved = {"q": reference}
+    for name, (groups, n_groups) in groupings.items():
+        bar.update(solve, advance=1, status=name)
+        solved[name] = tab.algorithm2(groups, n_groups)
+    bar.update(solve, advance=1, status="done")
+    return solved, values
+
+
+def _rounded(metrics: dict, solved: dict, seconds: dict, total: float) -> dict:
+    """The metrics rounded, with each solver's iterations and convergence and the times."""
+    metrics = {k: round(v, 6) if isinstance(v, float) else v for k, v in metrics.items()}
+    metrics["iterations"] = {name: s.iterations for name, s in solved.items()}
+    metrics["converged"] = {name: s.converged for name, s in solved.items()}
+    metrics["last_change"] = {name: round(s.last_change, 6) for name, s in solved.items()}
+    metrics["seconds"] = {k: round(v, 3) for k, v in seconds.items()}
+    metrics["seconds_total"] = round(total, 3)
+    return metrics
+
+
 def _diagnose(config: DiagnoseConfig, spec: TaskSpec, set_art: Artifact, sf_art: Artifact,
               quiet: bool) -> dict:
     from esc_cli.pretrain.embodied_set import load_set
@@ -289,26 +327,9 @@ def _diagnose(config: DiagnoseConfig, spec: TaskSpec, set_art: Artifact, sf_art:
 
         tab = Tabular(replay, config.gamma, config.max_iterations, config.tol,
                       config.q_max_iterations)
-        solve = bar.add_task("tabular solvers", total=4, status="q-learning")
-        reference = tab.q_learning()
-        values = tab.transition_values(reference.q)  # (T,)
         proto_groups = views.values["protos"][torch.from_numpy(replay.state_view)]  # (S, 6)
-        taken_proto = proto_groups.reshape(-1)[tab.pair]
-        metrics["value_r2_prototype"] = explained_share(values, taken_proto)
-        metrics["value_r2_pair"] = explained_share(values, tab.pair)
-        gen = torch.Generator().manual_seed(stream_seed(config.seed, OFFLINE, OFFLINE_INIT, 0))
-        n_random = metrics["prototypes_hit"]
-        groupings = {
-            "embodied": (proto_groups, len(prototypes)),
-            "random_groups": (torch.randint(0, n_random, proto_groups.shape, generator=gen),
-                              n_random),
-            "identity": (torch.arange(tab.n_pairs).view(-1, N_ACTIONS), tab.n_pairs),
-        }
-        solved = {"q": reference}
-        for name, (groups, n_groups) in groupings.items():
-            bar.update(solve, advance=1, status=name)
-            solved[name] = tab.algorithm2(groups, n_groups)
-        bar.update(solve, advance=1, status="done")
+        solved, values = _solve(tab, proto_groups, len(prototypes), metrics, config, bar)
+        reference = solved["q"]
         seconds["solve"] = time.perf_counter() - t0 - seconds["replay"] - seconds["coverage"]
         evaluate = bar.add_task("greedy episodes", total=len(POLICIES), status="")
         for name in POLICIES:
@@ -323,12 +344,7 @@ def _diagnose(config: DiagnoseConfig, spec: TaskSpec, set_art: Artifact, sf_art:
         metrics |= split_offline(spec, tab, replay, reference, values, solved["embodied"],
                                  proto_groups, len(prototypes), split_gen, config)
     seconds["evaluate"] = time.perf_counter() - t0 - sum(seconds.values())
-    metrics = {k: round(v, 6) if isinstance(v, float) else v for k, v in metrics.items()}
-    metrics["iterations"] = {name: s.iterations for name, s in solved.items()}
-    metrics["converged"] = {name: s.converged for name, s in solved.items()}
-    metrics["last_change"] = {name: round(s.last_change, 6) for name, s in solved.items()}
-    metrics["seconds"] = {k: round(v, 3) for k, v in seconds.items()}
-    metrics["seconds_total"] = round(time.perf_counter() - t0, 3)
+    metrics = _rounded(metrics, solved, seconds, time.perf_counter() - t0)
     result = {"set_id": set_art.id, "config": {**asdict(config), "task_params": spec.params()},
               "metrics": metrics}
     result["verdict"] = verdict(metrics, config.episodes)

@@ -92,11 +92,8 @@ def _pooling_key(run: Artifact) -> str:
     return json.dumps({"config": config, "inputs": inputs}, sort_keys=True, default=str)
 
 
-def load_runs(paths: list[Path], eps: float | None = None
-              ) -> tuple[str, dict[str, MethodCurves]]:
-    """Open and check the run artifacts; returns the task and each method's pooled seeds.
-
-    ``eps``: read each run's curve scored at that epsilon (None: each run's first)."""
+def _open_runs(paths: list[Path]) -> list[Artifact]:
+    """The run artifacts, each opened and checked once, all of one task."""
     if not paths:
         raise EscError("no runs given; pass one or more run artifacts: esc eval --runs RUN ...")
     runs: list[Artifact] = []
@@ -120,6 +117,33 @@ def load_runs(paths: list[Path], eps: float | None = None
         )
         raise EscError(f"the runs are of {len(tasks)} different tasks ({by_task}); "
                        "eval compares the runs of one task")
+    return runs
+
+
+def _pool(pooled: MethodCurves, run: Artifact, seeds, steps, success) -> None:
+    """Add ``run``'s seeds to a method's pooled curves: same config, disjoint seeds."""
+    method, first = pooled.method, pooled.runs[0]
+    if _pooling_key(run) != _pooling_key(first):
+        raise EscError(f"{run.path} and {first.path}: two {method} runs with different "
+                       "configs or inputs; pass one of them (only seeds may differ)")
+    common = sorted(set(seeds.tolist()) & set(pooled.seeds.tolist()))
+    if common:
+        raise EscError(f"{run.path} and {first.path}: both hold {method} seed {common[0]}; "
+                       "pool only runs of disjoint seeds")
+    if not np.array_equal(steps, pooled.steps):
+        raise EscError(f"{run.path} and {first.path}: {method} runs evaluated at different "
+                       "steps; pooled runs need the same evaluation steps")
+    pooled.runs.append(run)
+    pooled.seeds = np.concatenate([pooled.seeds, seeds])
+    pooled.success = np.concatenate([pooled.success, success])
+
+
+def load_runs(paths: list[Path], eps: float | None = None
+              ) -> tuple[str, dict[str, MethodCurves]]:
+    """Open and check the run artifacts; returns the task and each method's pooled seeds.
+
+    ``eps``: read each run's curve scored at that epsilon (None: each run's first)."""
+    runs = _open_runs(paths)
     curve_files = {run.id: curve_file(run, eps) for run in runs}
     scored = {eval_epsilon(run, eps) for run in runs} - {None}
     if len(scored) > 1:
@@ -136,22 +160,8 @@ def load_runs(paths: list[Path], eps: float | None = None
         method = run_label(run.config, shared)
         if method not in methods:
             methods[method] = MethodCurves(method, [run], seeds, steps, success)
-            continue
-        pooled = methods[method]
-        first = pooled.runs[0]
-        if _pooling_key(run) != _pooling_key(first):
-            raise EscError(f"{run.path} and {first.path}: two {method} runs with different "
-                           "configs or inputs; pass one of them (only seeds may differ)")
-        common = sorted(set(seeds.tolist()) & set(pooled.seeds.tolist()))
-        if common:
-            raise EscError(f"{run.path} and {first.path}: both hold {method} seed {common[0]}; "
-                           "pool only runs of disjoint seeds")
-        if not np.array_equal(steps, pooled.steps):
-            raise EscError(f"{run.path} and {first.path}: {method} runs evaluated at different "
-                           "steps; pooled runs need the same evaluation steps")
-        pooled.runs.append(run)
-        pooled.seeds = np.concatenate([pooled.seeds, seeds])
-        pooled.success = np.concatenate([pooled.success, success])
+        else:
+            _pool(methods[method], run, seeds, steps, success)
     for pooled in methods.values():  # by seed: runs of seeds 0-7 and 8-15 read as one of 0-15
         order = np.argsort(pooled.seeds, kind="stable")
         pooled.seeds, pooled.success = pooled.seeds[order], pooled.success[order]

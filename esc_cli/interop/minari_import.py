@@ -167,16 +167,7 @@ def import_minari(dataset_id: str, out: Path | None = None, minari_path: Path | 
     if not (data_path / "metadata.json").is_file():
         raise EscError(_not_here(minari, dataset_id, root))
     with using_root(root):
-        try:
-            dataset = minari.load_dataset(dataset_id)
-        except Exception as err:  # noqa: BLE001 - any failure: Minari cannot read it
-            raise EscError(f"{dataset_id}: Minari cannot read the dataset at {data_path} "
-                           f"({err})") from None
-        views = views_of(dataset.observation_space, dataset_id)
-        if not _discrete_from_zero(dataset.action_space):
-            raise EscError(f"{dataset_id}: actions are {_short(dataset.action_space)}, not "
-                           "MiniGrid's discrete actions 0..6; esc imports MiniGrid datasets "
-                           "only")
+        dataset, views = _open_minigrid(minari, dataset_id, data_path)
         found = scan(dataset, views, dataset_id, drop_done)
         labels, domain_of, episode_of, per_domain = _labels(dataset, found, domain_labels,
                                                             dataset_id)
@@ -220,6 +211,20 @@ def import_minari(dataset_id: str, out: Path | None = None, minari_path: Path | 
                                "minari_version": config["minari_version"],
                                "total_episodes": len(found.lengths)}}
     return writer.commit(), False
+
+
+def _open_minigrid(minari, dataset_id: str, data_path: Path):
+    """The Minari dataset and its view space, refused unless it is a MiniGrid dataset."""
+    try:
+        dataset = minari.load_dataset(dataset_id)
+    except Exception as err:  # noqa: BLE001 - any failure: Minari cannot read it
+        raise EscError(f"{dataset_id}: Minari cannot read the dataset at {data_path} "
+                       f"({err})") from None
+    views = views_of(dataset.observation_space, dataset_id)
+    if not _discrete_from_zero(dataset.action_space):
+        raise EscError(f"{dataset_id}: actions are {_short(dataset.action_space)}, not "
+                       "MiniGrid's discrete actions 0..6; esc imports MiniGrid datasets only")
+    return dataset, views
 
 
 def _discrete_from_zero(space) -> bool:

@@ -115,37 +115,14 @@ def collect(
         store_path, config, specs
     )
     todo = [d for d in range(config.domains) if d not in done]
-    S = config.samples_per_domain
-    arrays = {name: group[name] for name in ARRAYS}
-
-    def write(d: int, start: int, block: dict) -> None:
-        rows = slice(d * S + start, d * S + start + len(block["action"]))
-        for name, values in block.items():
-            arrays[name][rows] = values
-
     t0 = time.perf_counter()
     with progress(quiet) as bar:
-        task = bar.add_task("collect", total=len(todo) * S, status=f"{len(done)} domains resumed")
-
-        def domain_done(d: int) -> None:
-            done.add(d)
-            _write_done(partial, done)
-
-        if backend == "ray":
-            collect_domains(specs, config, todo, store_path, domain_done,
-                            lambda n: bar.advance(task, n), ray_address, workers)
-        elif workers == 1 or len(todo) <= 1:
-            for d in todo:
-                for start, block in domain_samples(specs[d], config):
-                    write(d, start, block)
-                    bar.advance(task, len(block["action"]))
-                done.add(d)
-                _write_done(partial, done)
-        else:
-            _run_pool(specs, config, todo, min(workers, len(todo)), write, done, partial,
-                      lambda n: bar.advance(task, n))
+        task = bar.add_task("collect", total=len(todo) * config.samples_per_domain,
+                            status=f"{len(done)} domains resumed")
+        _collect_domains(specs, config, todo, group, done, partial, workers, backend,
+                         ray_address, lambda n: bar.advance(task, n))
     seconds = time.perf_counter() - t0
-    collected = len(todo) * S
+    collected = len(todo) * config.samples_per_domain
     stored = dir_bytes(store_path)
     writer.metrics = {
         "samples": config.samples,
@@ -161,6 +138,36 @@ def collect(
     writer.extra = {"domains": specs}
     (partial / DONE_FILE).unlink(missing_ok=True)
     return writer.commit(), False
+
+
+def _collect_domains(specs, config: CollectConfig, todo: list[int], group, done: set,
+                     partial: Path, workers: int, backend: str, ray_address: str | None,
+                     advance) -> None:
+    """Collect domains ``todo`` into the store, as Ray tasks, in this process or in a pool
+    of ``workers``; each domain is marked done (resumable) once all its rows are written."""
+    S = config.samples_per_domain
+    arrays = {name: group[name] for name in ARRAYS}
+
+    def write(d: int, start: int, block: dict) -> None:
+        rows = slice(d * S + start, d * S + start + len(block["action"]))
+        for name, values in block.items():
+            arrays[name][rows] = values
+
+    def domain_done(d: int) -> None:
+        done.add(d)
+        _write_done(partial, done)
+
+    if backend == "ray":
+        collect_domains(specs, config, todo, partial / "data.zarr", domain_done, advance,
+                        ray_address, workers)
+    elif workers == 1 or len(todo) <= 1:
+        for d in todo:
+            for start, block in domain_samples(specs[d], config):
+                write(d, start, block)
+                advance(len(block["action"]))
+            domain_done(d)
+    else:
+        _run_pool(specs, config, todo, min(workers, len(todo)), write, done, partial, advance)
 
 
 def _run_pool(specs, config, todo, workers, write, done, partial, advance) -> None:

@@ -239,10 +239,30 @@ def build_set(config: BuildSetConfig, dataset: Path | str, sf: Path | str,
     ds = open_artifact(dataset, kind="dataset")
     sf_artifact = open_artifact(sf, kind="sf")
     vae_artifact = check_lineage(ds, sf_artifact)
-    group = open_dataset(ds)
     n_domains = int(ds.config["domains"])
     per_domain = int(ds.config["samples_per_domain"])
-    n_samples = n_domains * per_domain
+    fit_samples = _fit_samples(config, n_domains * per_domain)
+    net = load_sf(sf_artifact, device=str(dev))
+    resolved = {**asdict(config), "fit_samples": fit_samples, "latent_dim": int(net.latent_dim),
+                "algorithm": "weighted lloyd on distinct pairs"}
+    writer = ArtifactWriter("set", resolved, out=out, force=force, runtime={"device": str(dev)},
+                            inputs={"dataset": ds, "sf": sf_artifact, "vae": vae_artifact})
+    existing = writer.existing()
+    if existing is not None:
+        return existing, True
+    with progress(quiet) as bar:
+        prototypes, counts, metrics = _cluster(config, open_dataset(ds), net, dev,
+                                               (n_domains, per_domain, fit_samples), bar)
+    writer.metrics = metrics
+    writer.shapes = {"prototypes": list(prototypes.shape), "counts": [config.k]}
+    writer.dtypes = {"prototypes": "float32", "counts": "int64"}
+    partial = writer.begin()
+    save_file({"prototypes": prototypes, "counts": counts}, str(partial / SET_FILE))
+    return writer.commit(), False
+
+
+def _fit_samples(config: BuildSetConfig, n_samples: int) -> int:
+    """The samples the clustering is fitted on (0: all, up to FIT_CAP), checked."""
     fit_samples = config.fit_samples or min(n_samples, FIT_CAP)
     if fit_samples > n_samples:
         raise EscError(f"--fit-samples {fit_samples}: the dataset holds only {n_samples} "
@@ -250,16 +270,10 @@ def build_set(config: BuildSetConfig, dataset: Path | str, sf: Path | str,
     if config.k > fit_samples:
         raise EscError(f"--k {config.k}: larger than the {fit_samples} samples the clustering "
                        "is fitted on; choose a smaller --k or more --fit-samples")
-    net = load_sf(sf_artifact, device=str(dev))
-    latent_dim = int(net.latent_dim)
-    resolved = {**asdict(config), "fit_samples": fit_samples, "latent_dim": latent_dim,
-                "algorithm": "weighted lloyd on distinct pairs"}
-    writer = ArtifactWriter("set", resolved, out=out, force=force, runtime={"device": str(dev)},
-                            inputs={"dataset": ds, "sf": sf_artifact, "vae": vae_artifact})
-    existing = writer.existing()
-    if existing is not None:
-        return existing, True
+    return fit_samples
 
+
+def _psi_fn(net, dev):
     @torch.no_grad()
     def psi_fn(obs: np.ndarray, action: np.ndarray) -> torch.Tensor:
         # (U,7,7,3) uint8, (U,) -> (U, d) on dev, in slices that keep the MLP's memory small
@@ -269,52 +283,65 @@ def build_set(config: BuildSetConfig, dataset: Path | str, sf: Path | str,
                                  strict=True)]
         return torch.cat(parts)
 
-    ranges = fit_ranges(n_domains, per_domain, fit_samples)
-    fit_all = fit_samples == n_samples
+    return psi_fn
+
+
+def _cluster(config: BuildSetConfig, group, net, dev, sizes: tuple[int, int, int], bar):
+    """psi of the fit samples' distinct pairs, k-means on them, then every sample's nearest
+    prototype: (prototypes, counts, metrics)."""
+    n_domains, per_domain, fit_samples = sizes
+    n_samples = n_domains * per_domain
+    psi_fn = _psi_fn(net, dev)
     t0 = time.perf_counter()
-    with progress(quiet) as bar:
-        task = bar.add_task("psi (fit)", total=fit_samples, status="")
-        points, weights = distinct_psi(stream(group, ranges), psi_fn,
-                                       on_rows=lambda n: bar.advance(task, n))
-        if config.k > len(points):
-            raise EscError(f"--k {config.k}: larger than the {len(points)} distinct (x, a) "
-                           f"pairs among the {fit_samples} fit samples; choose --k at most "
-                           f"{len(points)}")
-        t_psi = time.perf_counter() - t0
-        task = bar.add_task("k-means", total=config.max_iter, status="")
-
-        def on_iter(i: int, objective: float) -> None:
-            bar.update(task, completed=i, status=f"inertia {objective:.5g}")
-
-        result = kmeans(points.to(dev), weights, config.k, seed=config.seed,
-                        max_iter=config.max_iter, tol=config.tol, init=config.init,
-                        on_iter=on_iter)
-        bar.update(task, completed=config.max_iter)
-        t_fit = time.perf_counter() - t0 - t_psi
-        fit_inertia = result.objective
+    task = bar.add_task("psi (fit)", total=fit_samples, status="")
+    points, weights = distinct_psi(stream(group, fit_ranges(n_domains, per_domain, fit_samples)),
+                                   psi_fn, on_rows=lambda n: bar.advance(task, n))
+    if config.k > len(points):
+        raise EscError(f"--k {config.k}: larger than the {len(points)} distinct (x, a) "
+                       f"pairs among the {fit_samples} fit samples; choose --k at most "
+                       f"{len(points)}")
+    t_psi = time.perf_counter() - t0
+    task = bar.add_task("k-means", total=config.max_iter, status="")
+    result = kmeans(points.to(dev), weights, config.k, seed=config.seed,
+                    max_iter=config.max_iter, tol=config.tol, init=config.init,
+                    on_iter=lambda i, objective: bar.update(task, completed=i,
+                                                            status=f"inertia {objective:.5g}"))
+    bar.update(task, completed=config.max_iter)
+    t_fit = time.perf_counter() - t0 - t_psi
+    if fit_samples == n_samples:  # every sample is a fit sample: its label is already known
         counts = torch.zeros(config.k, dtype=torch.int64)
-        if fit_all:  # every sample is a fit sample: its label is already known
-            counts.index_add_(0, result.labels.cpu(), weights)
-            inertia = fit_inertia
-        else:
-            projection = Projection(result.centres, device=dev)
-            inertia = 0.0
-            task = bar.add_task("assign", total=n_samples, status="")
-            for batch in stream(group, [(0, n_samples)]):
-                _, obs, action, c = distinct(batch)
-                index, sq_dist = projection.nearest_index(psi_fn(obs, action))
-                c = torch.from_numpy(c)
-                counts.index_add_(0, index.cpu(), c)
-                inertia += float((sq_dist.double().cpu() * c).sum())
-                bar.advance(task, len(batch["action"]))
-    t_assign = time.perf_counter() - t0 - t_psi - t_fit
+        counts.index_add_(0, result.labels.cpu(), weights)
+        inertia = result.objective
+    else:
+        counts, inertia = _assign(group, n_samples, Projection(result.centres, device=dev),
+                                  psi_fn, config.k, bar)
+    seconds = {"seconds_psi": round(t_psi, 3), "seconds_fit": round(t_fit, 3),
+               "seconds_assign": round(time.perf_counter() - t0 - t_psi - t_fit, 3)}
+    return result.centres.cpu().contiguous(), counts, _set_metrics(
+        counts, inertia, n_samples, result, len(points), seconds)
 
-    prototypes = result.centres.cpu().contiguous()
+
+def _assign(group, n_samples: int, projection, psi_fn, k: int, bar) -> tuple[torch.Tensor, float]:
+    """Every sample's nearest prototype: the counts (k,) and the total squared distance."""
+    counts, inertia = torch.zeros(k, dtype=torch.int64), 0.0
+    task = bar.add_task("assign", total=n_samples, status="")
+    for batch in stream(group, [(0, n_samples)]):
+        _, obs, action, c = distinct(batch)
+        index, sq_dist = projection.nearest_index(psi_fn(obs, action))
+        c = torch.from_numpy(c)
+        counts.index_add_(0, index.cpu(), c)
+        inertia += float((sq_dist.double().cpu() * c).sum())
+        bar.advance(task, len(batch["action"]))
+    return counts, inertia
+
+
+def _set_metrics(counts, inertia: float, n_samples: int, result, distinct_pairs: int,
+                 seconds: dict) -> dict:
     sizes = counts.double()
-    writer.metrics = {
+    return {
         "inertia": inertia,
         "inertia_per_sample": inertia / n_samples,
-        "fit_inertia": fit_inertia,
+        "fit_inertia": result.objective,
         "empty_clusters": int((counts == 0).sum()),
         "cluster_size_min": int(counts.min()),
         "cluster_size_p10": float(sizes.quantile(0.1)),
@@ -322,18 +349,11 @@ def build_set(config: BuildSetConfig, dataset: Path | str, sf: Path | str,
         "cluster_size_p90": float(sizes.quantile(0.9)),
         "cluster_size_max": int(counts.max()),
         "samples_assigned": int(counts.sum()),
-        "fit_distinct_pairs": len(points),
+        "fit_distinct_pairs": distinct_pairs,
         "iterations": result.iterations,
         "init": result.init,
-        "seconds_psi": round(t_psi, 3),
-        "seconds_fit": round(t_fit, 3),
-        "seconds_assign": round(t_assign, 3),
+        **seconds,
     }
-    writer.shapes = {"prototypes": list(prototypes.shape), "counts": [config.k]}
-    writer.dtypes = {"prototypes": "float32", "counts": "int64"}
-    partial = writer.begin()
-    save_file({"prototypes": prototypes, "counts": counts}, str(partial / SET_FILE))
-    return writer.commit(), False
 
 
 def load_set(set_artifact: Artifact | str | Path) -> tuple[torch.Tensor, torch.Tensor]:

@@ -150,6 +150,30 @@ def merge_groups(writer, config, groups: list[Path], seconds: float, per_task: i
     return commit_run(writer, rows, weights, seeds, metrics, extra_rows)
 
 
+def _submit_groups(prepared: list[tuple], task, board, seeds_per_task: int, resume: bool,
+                   tensorboard: bool, command_id: str) -> tuple[dict, dict, dict]:
+    """Begin each run's partial directory and submit its seed groups as Ray tasks: the refs
+    (-> (run index, group key)), each run's group directories, each group's seed count."""
+    refs, groups, totals = {}, {}, {}
+    for index, config, set_path, writer in prepared:
+        can_resume = resume and writer.resumable() and not writer.force
+        partial = writer.begin()
+        if not can_resume:
+            shutil.rmtree(partial / GROUPS_DIR, ignore_errors=True)
+        (partial / GROUPS_DIR).mkdir(exist_ok=True)
+        groups[index] = []
+        for first, count in group_seeds(config.seed, config.seeds, seeds_per_task):
+            out = (partial / GROUPS_DIR / _group_name(first, count)).resolve()
+            groups[index].append(out)
+            key = f"{index}/{out.name}"
+            totals[key] = count
+            sub = replace(config, seed=first, seeds=count)
+            path = str(Path(set_path).resolve()) if set_path is not None else None
+            refs[task.remote(sub, path, str(out), key, board, tensorboard,
+                             command_id)] = (index, key)
+    return refs, groups, totals
+
+
 def finetune_runs(jobs: list[tuple], seeds_per_task: int = 16, resume: bool = False,
                   address: str | None = None, quiet: bool = False, tensorboard: bool = True,
                   force: bool = False, workers: int | None = None) -> list[tuple[Artifact, bool]]:
@@ -176,27 +200,13 @@ def finetune_runs(jobs: list[tuple], seeds_per_task: int = 16, resume: bool = Fa
                                               soft=False)
         board = ray.remote(num_cpus=0)(ProgressBoard).options(scheduling_strategy=here).remote()
         task = ray.remote(num_cpus=1, max_retries=MAX_RETRIES)(_train_group)
-        refs, groups, bars, totals = {}, {}, {}, {}
         command_id = uuid.uuid4().hex  # tells this command's attempts from an earlier one's
         start = time.perf_counter()
-        for index, config, set_path, writer in prepared:
-            can_resume = resume and writer.resumable() and not writer.force
-            partial = writer.begin()
-            if not can_resume:
-                shutil.rmtree(partial / GROUPS_DIR, ignore_errors=True)
-            (partial / GROUPS_DIR).mkdir(exist_ok=True)
-            groups[index] = []
-            for first, count in group_seeds(config.seed, config.seeds, seeds_per_task):
-                out = (partial / GROUPS_DIR / _group_name(first, count)).resolve()
-                groups[index].append(out)
-                key = f"{index}/{out.name}"
-                totals[key] = count
-                sub = replace(config, seed=first, seeds=count)
-                path = str(Path(set_path).resolve()) if set_path is not None else None
-                refs[task.remote(sub, path, str(out), key, board, tensorboard,
-                                 command_id)] = (index, key)
-            bars[index] = bar.add_task(f"finetune {config.method}", total=config.steps,
-                                       status=f"0/{len(groups[index])} groups")
+        refs, groups, totals = _submit_groups(prepared, task, board, seeds_per_task, resume,
+                                              tensorboard, command_id)
+        bars = {index: bar.add_task(f"finetune {config.method}", total=config.steps,
+                                    status=f"0/{len(groups[index])} groups")
+                for index, config, *_ in prepared}
         done = {index: 0 for index, *_ in prepared}
         first_seen: dict[str, int] = {}
 
