@@ -81,7 +81,7 @@ def evaluate_views(runner, obs: np.ndarray, texts: list[str]) -> dict[str, np.nd
         n = q.shape[0]
         return {"q": q.numpy(), "phi": np.zeros(n, np.float32), "v_argmax": np.full(n, -1),
                 "keys": np.full((n, 6), -1)}
-    keys = runner.v_keys(obs_ids)  # (N, 6): prototype of Pi(x, a) for each action
+    keys = agent.v_keys(obs_ids)  # (N, 6): prototype of Pi(x, a) for each action
     phi = agent.potential(keys[:, None, :])[:, 0]  # (N,)
     v = agent.v_target_of_proto(keys)  # (N, 6): V_proj(Pi(x, a))
     return {"q": q.numpy(), "phi": phi.numpy(), "v_argmax": v.argmax(-1).numpy(),

@@ -114,7 +114,7 @@ class Runner:
         self.obs_ids, self.text_ids = self.views.ids(self.obs), self._text_ids(self.text)  # (N,)
         obs_ids = torch.from_numpy(self.obs_ids)[:, None]  # (N, 1)
         text_ids = torch.from_numpy(self.text_ids)[:, None]
-        q = self.agent.q(self.agent.inputs(None, obs_ids, text_ids))  # (N, 1, 6)
+        q = self.agent.q_values(self.agent.inputs(None, obs_ids, text_ids))  # (N, 1, 6)
         greedy = q[:, 0].argmax(dim=-1).numpy()
         return np.where(self.coin[:, t] < eps, self.random_action[:, t], greedy)
 
@@ -138,10 +138,12 @@ class Runner:
                 self.ended_returns.append(float(self.episode_return[i]))
                 self.episode_return[i] = 0.0
             obs_after[i], text_after[i] = view, text
+        next_ids = self.views.ids(next_obs)
+        self.agent.observe(self.step, next_ids, rewards)  # the task's reward, before a bonus
         if self.bonus is not None:  # training reward only: evaluation never sees it
             rewards = rewards + self.bonus_rewards(actions)
         self.ended_bonus = []
-        self.replay.add(obs=self.obs_ids, next_obs=self.views.ids(next_obs), action=actions,
+        self.replay.add(obs=self.obs_ids, next_obs=next_ids, action=actions,
                         reward=rewards, terminated=terminated, text=self.text_ids,
                         next_text=self._text_ids(next_text), ended=ended)
         if self.learns_returns:  # v_target=return: the ended episodes' returns-to-go
@@ -176,7 +178,7 @@ class Runner:
             obs_ids = torch.from_numpy(self.views.ids(views.reshape(-1, VIEW, VIEW, 3)))
             text_ids = torch.from_numpy(self._text_ids(texts))
             inputs = self.agent.inputs(None, obs_ids.view(n, k), text_ids.view(n, k))
-            return self.agent.q(inputs).argmax(-1).numpy()  # (N, K)
+            return self.agent.q_values(inputs).argmax(-1).numpy()  # (N, K)
 
         return score_episodes(self.seeds, self.eval_envs, round_, eps, greedy)
 

@@ -19,9 +19,9 @@ if TYPE_CHECKING:
     from esc_cli.rl.tables import ViewTable
     from esc_cli.rl.text import TextTable
 
-# the pre-trained pieces a method can need, each opened through --set's lineage; "sf" also
-# loads the set's prototypes (the projection Pi)
-PIECES = ("set", "sf", "vae", "dataset")
+# the pre-trained pieces a method can need, each opened through --set's lineage but "fb"
+# (given by --fb); "sf" also loads the set's prototypes (the projection Pi)
+PIECES = ("set", "sf", "vae", "dataset", "fb")
 
 
 class Setup(NamedTuple):
@@ -56,6 +56,10 @@ class Method:
     def features(cls, hyper, pretrained) -> dict:
         """Frozen per-view features the run's view table computes once per view."""
         return {}
+
+    def observe(self, step: int, next_ids, rewards) -> None:
+        """Hears each env step's next views' table ids (N,) and the task's rewards (N,), before
+        any bonus (dqn-fb infers its task vector from them); most methods ignore them."""
 
     @classmethod
     def replay_returns(cls, hyper) -> bool:

@@ -146,6 +146,11 @@ class DQN(Method):
             return x
         return TextInput(x, text_ids, self.texts.vectors)  # (N, B, 147) and (N, B) ids
 
+    def q_values(self, inputs, net=None) -> torch.Tensor:
+        """Q(x, .) (N, B, 6) of ``inputs`` by ``net`` (the online Q unless given): what the
+        agent acts, evaluates and learns on."""
+        return (net or self.q)(inputs)
+
     # -- the batch -----------------------------------------------------------------------
     def sample(self, replay: Replay, rngs: list[np.random.Generator]) -> dict:
         """One batch (N, B) per seed from its own replay."""
@@ -172,10 +177,10 @@ class DQN(Method):
     # -- the update ----------------------------------------------------------------------
     def next_values(self, batch: dict):
         """Q_target(x', .) (N, B, 6), the bootstrapped action (Double DQN) and the discount."""
-        q_next = self.q_target(batch["next_input"])
+        q_next = self.q_values(batch["next_input"], self.q_target)
         best = None
         if self.hyper.double:  # a* from the online net, its value from the target net
-            best = self.q(batch["next_input"]).argmax(dim=-1, keepdim=True)  # (N, B, 1)
+            best = self.q_values(batch["next_input"]).argmax(dim=-1, keepdim=True)  # (N, B, 1)
         return q_next, best, batch.get("discount", self.hyper.gamma)
 
     def targets(self, batch: dict, step: int = 0):
@@ -187,7 +192,7 @@ class DQN(Method):
         """One iteration: the target from the target net, then Q's Adam step."""
         with torch.no_grad():
             y_q, y_second = self.targets(batch, step)
-        q_taken = self.q(batch["input"]).gather(-1, batch["action"][..., None]).squeeze(-1)
+        q_taken = self.q_values(batch["input"]).gather(-1, batch["action"][..., None]).squeeze(-1)
         q_loss = per_seed_loss(q_taken, y_q, self.hyper.loss)
         self.step_net(self.q, self.q_opt, q_loss)
         losses = {"q_loss": q_loss.item() / len(batch["reward"])}
