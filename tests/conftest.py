@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import replace
 
 import pytest
 
@@ -43,6 +44,20 @@ def tiny_set(tiny_dataset, tmp_path_factory):
     built, _ = build_set(BuildSetConfig(k=12, max_iter=5), tiny_dataset.path, sf.path,
                          out=root / "set", quiet=True)
     return built
+
+
+@pytest.fixture(scope="session")
+def tiny_fb(tiny_dataset, tmp_path_factory):
+    """Real fb artifacts on the tiny dataset: F and B trained a little, and their untrained
+    control (--steps 0), the same config otherwise."""
+    from esc_cli.pretrain.fb import FBConfig, train_fb
+
+    root = tmp_path_factory.mktemp("fb")
+    config = FBConfig(z_dim=8, hidden=32, backward_hidden=32, batch_size=32, steps=60)
+    trained, _ = train_fb(config, tiny_dataset.path, out=root / "fb", quiet=True, threads=1)
+    control, _ = train_fb(replace(config, steps=0), tiny_dataset.path, out=root / "fb0",
+                          quiet=True, threads=1)
+    return trained, control
 
 
 @pytest.fixture(scope="session")

@@ -230,7 +230,7 @@ def test_bad_k(tiny_dataset, tiny_sf, tmp_path):
 
 def test_wrong_artifact_kinds(tiny_dataset, tiny_sf, tmp_path):
     bad(["--dataset", str(tiny_sf.path), "--sf", str(tiny_sf.path)], tmp_path,
-        "is a sf artifact")
+        "is an sf artifact")
     bad(["--dataset", str(tiny_dataset.path), "--sf", str(tiny_dataset.path)], tmp_path,
         "is a dataset artifact")
     bad(["--dataset", str(tmp_path / "nope"), "--sf", str(tiny_sf.path)], tmp_path,

@@ -308,7 +308,7 @@ def test_wrong_kind_or_incomplete_inputs_are_refused(tiny_dataset, tiny_vae, tin
                    out)
     assert_refused(["--dataset", tiny_dataset.path, "--vae", tiny_dataset.path],
                    "is a dataset artifact", out)
-    assert_refused(["--dataset", tiny_dataset.path, "--vae", tiny_sf.path], "is a sf artifact",
+    assert_refused(["--dataset", tiny_dataset.path, "--vae", tiny_sf.path], "is an sf artifact",
                    out)
     no_weights = tmp_path / "no_weights"
     shutil.copytree(tiny_vae.path, no_weights)

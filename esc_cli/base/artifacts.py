@@ -23,8 +23,8 @@ from pathlib import Path
 from typing import Any
 
 # Bump a kind's schema when the layout of what it stores changes.
-SCHEMAS: dict[str, int] = {"dataset": 1, "vae": 1, "sf": 1, "set": 1, "run": 1, "report": 1,
-                           "diagnosis": 1}
+SCHEMAS: dict[str, int] = {"dataset": 1, "vae": 1, "sf": 1, "fb": 1, "set": 1, "run": 1,
+                           "report": 1, "diagnosis": 1}
 MANIFEST = "manifest.json"
 PARTIAL_MARK = "partial.json"
 HASH = "blake2b"  # the files' hash: hashlib.blake2b, 32-byte digest, hex
@@ -85,6 +85,7 @@ def damaged(path: Path, what: str, rebuild: str = "build it again") -> EscError:
 
 
 REBUILD = {"dataset": "collect it again", "vae": "train it again", "sf": "train it again",
+           "fb": "train it again",
            "set": "build it again", "run": "run finetune again", "report": "run eval again",
            "diagnosis": "run diagnose again"}
 
@@ -176,10 +177,15 @@ def read_manifest(path: Path) -> dict | None:
         raise EscError(f"{path}: manifest.json is not valid JSON ({err})") from None
 
 
+def article(kind: str) -> str:
+    """"a" or "an" before a kind's name, as it is read aloud ("an sf", "an fb", "a set")."""
+    return "an" if kind in ("sf", "fb") or kind[:1] in "aeiou" else "a"
+
+
 def open_artifact(path: Path | str, kind: str | None = None) -> Artifact:
     """Open a complete artifact, checking kind, schema and completeness."""
     path = Path(path)
-    want = f"a {kind} artifact" if kind else "an artifact"
+    want = f"{article(kind)} {kind} artifact" if kind else "an artifact"
     if not path.exists():
         raise EscError(f"{path}: no such directory; pass the path of {want}")
     if not path.is_dir():
@@ -194,7 +200,8 @@ def open_artifact(path: Path | str, kind: str | None = None) -> Artifact:
         if key not in manifest:
             raise EscError(f"{path}: manifest.json lacks '{key}'; the artifact is damaged")
     if kind is not None and manifest["kind"] != kind:
-        raise EscError(f"{path}: is a {manifest['kind']} artifact, but {want} is needed here")
+        raise EscError(f"{path}: is {article(manifest['kind'])} {manifest['kind']} artifact, but "
+                       f"{want} is needed here")
     expected = SCHEMAS.get(manifest["kind"])
     if expected is None:
         raise EscError(f"{path}: unknown artifact kind '{manifest['kind']}'")

@@ -31,8 +31,9 @@ from esc_cli.base.artifacts import MANIFEST, PARTIAL_MARK, SCHEMAS, EscError, in
 PARTIAL = re.compile(r"\.(?P<name>.+)\.partial")
 STATUS_STYLE = {"complete": "", "incomplete": "yellow", "damaged": "red"}
 # stages whose same command goes on from a checkpoint only when told to
-NEEDS_RESUME_FLAG = ("train-vae", "train-sf", "finetune")
-STAGE_OF = {"dataset": "collect", "vae": "train-vae", "sf": "train-sf", "set": "build-set",
+NEEDS_RESUME_FLAG = ("train-vae", "train-sf", "train-fb", "finetune")
+STAGE_OF = {"dataset": "collect", "vae": "train-vae", "sf": "train-sf", "fb": "train-fb",
+            "set": "build-set",
             "run": "finetune", "report": "eval", "diagnosis": "diagnose"}
 
 
@@ -173,19 +174,18 @@ def _dataset_config(c: dict, m: dict) -> str:
 
 
 def _report_metric(c: dict, m: dict) -> str:
+    """The report's methods by final success, best first (at most three)."""
     final = {k.removesuffix(".final_success"): v for k, v in m.items()
              if k.endswith(".final_success")}
-    ours = final.pop("dqn-embodied", None)
-    best = max(final, key=final.get) if final else None
-    parts = [f"dqn-embodied {ours:.2f}"] if ours is not None else []
-    if best is not None:
-        parts.append(f"best baseline {best} {final[best]:.2f}")
-    return "final success: " + ", ".join(parts) if parts else ""
+    best = sorted(final, key=final.get, reverse=True)[:3]
+    return ("final success: " + ", ".join(f"{name} {final[name]:.2f}" for name in best)
+            if best else "")
 
 
 CONFIG_WORDS = {
     "dataset": _dataset_config,
     "vae": lambda c, m: f"d={c['latent_dim']}, {count(c['steps'])} steps",
+    "fb": lambda c, m: (f"d={c['z_dim']}, {c['conservative']}, {count(c['steps'])} steps"),
     "sf": lambda c, m: (f"λu={c['lambda_u']:g} λl={c['lambda_l']:g}, "
                         f"{count(c['steps'])} steps"),
     "set": lambda c, m: f"K={c['k']}",
@@ -196,6 +196,7 @@ CONFIG_WORDS = {
 METRIC_WORDS = {
     "dataset": lambda c, m: f"{count(m['samples'])} samples",
     "vae": lambda c, m: f"elbo {m['elbo']:.2f}",
+    "fb": lambda c, m: f"fb loss {m['train_fb_last']:.3f}" if "train_fb_last" in m else "",
     "sf": lambda c, m: (f"probe {m['domain_probe_accuracy']:.2f} "
                         f"(chance {m['chance']:.2f})"),
     "set": lambda c, m: f"inertia/sample {m['inertia_per_sample']:.3g}",

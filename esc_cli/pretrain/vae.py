@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from esc_cli.base.artifacts import Artifact, EscError, damaged, open_artifact
+from esc_cli.base.artifacts import Artifact, EscError, article, damaged, open_artifact
 from esc_cli.base.data import OBS_SHAPE, RandomBatches, iter_batches, open_dataset, split
 from esc_cli.base.device import resolve_device, torch_threads
 from esc_cli.base.options import option
@@ -88,7 +88,8 @@ def load_trained(artifact: Artifact | str | Path, kind: str, build) -> tuple[Art
     if not isinstance(artifact, Artifact):
         artifact = open_artifact(artifact, kind=kind)
     if artifact.kind != kind:
-        raise EscError(f"{artifact.path}: is a {artifact.kind} artifact, not a {kind}")
+        raise EscError(f"{artifact.path}: is {article(artifact.kind)} {artifact.kind} artifact, "
+                       f"not {article(kind)} {kind}")
     weights = artifact.path / MODEL_FILE
     if not weights.is_file():
         raise damaged(artifact.path, f"{MODEL_FILE} is missing", "train it again")
