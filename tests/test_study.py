@@ -167,9 +167,11 @@ def test_paper_verdict_report_reproduces_the_committed_numbers(tmp_path):
         assert set(again["comparisons"].values()) == {"too few seeds"}
 
 
-def test_the_study_ids_are_finetunes_ids(tiny_set, tmp_path):
-    """The ids read from the set's lineage are the ones prepare_run makes, for every method."""
-    arms = "\n".join(f'[arms.{m}]\nmethod = "{m}"\n' for m in KNOWN_METHODS)
+def test_the_study_ids_are_finetunes_ids(tiny_set, tiny_fb, tmp_path):
+    """The ids read from the set's lineage are the ones prepare_run makes, for every method
+    (dqn-fb's fb given by its arm)."""
+    fb = {m: f'fb = "{tiny_fb[0].path}"\n' for m in KNOWN_METHODS if "fb" in KNOWN_METHODS[m].needs}
+    arms = "\n".join(f'[arms.{m}]\nmethod = "{m}"\n{fb.get(m, "")}' for m in KNOWN_METHODS)
     file = write_study(tmp_path, f'name = "ids"\nset = "{tiny_set.path}"\nseeds = 3\n'
                        f'eval_epsilon = [0, 0.05]\nprotocol = "paper"\n'
                        f'hp = {{ hidden = [16, 16] }}\n[tasks.goal]\nroom_size = 6\n{arms}')

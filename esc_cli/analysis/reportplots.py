@@ -14,7 +14,7 @@ from esc_cli.methods.registry import PAPER_METHOD as METHOD
 
 # after tab10's spare four: colours that no tab10 colour resembles
 FAR_FROM_TAB10 = ("#1b9e77", "#7570b3", "#000000", "#66a61e", "#e6ab02", "#a6cee3",
-                  "#fb9a99", "#6a3d9a")
+                  "#fb9a99", "#6a3d9a", "#b2df8a")
 
 
 def colour_of(methods: dict) -> dict[str, tuple]:

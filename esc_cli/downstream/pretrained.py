@@ -1,6 +1,6 @@
 """The pre-trained pieces a downstream method needs, opened from ``--set`` through the
 manifests' lineage: the set and its sf (dqn-embodied, and a count bonus over prototypes),
-the vae (dqn-vae), the dataset (er)."""
+the vae (dqn-vae), the dataset (er); and, from ``--fb``, an fb artifact (dqn-fb)."""
 
 from __future__ import annotations
 
@@ -24,17 +24,24 @@ class Pretrained:
     sf: torch.nn.Module | None = None
     projection: object | None = None  # esc_cli.pretrain.projection.Projection
     dataset: Artifact | None = None
+    fb: torch.nn.Module | None = None  # esc_cli.pretrain.fbnets.FB, frozen
 
 
-def open_pretrained(name: str, set_path: Path | None, hyper=None) -> Pretrained:
+def open_pretrained(name: str, set_path: Path | None, hyper=None,
+                    fb_path: str | Path | None = None) -> Pretrained:
     """Check and open what method ``name`` (with ``hyper``) needs (its ``needs``); EscError
     (nothing written) on any problem. A count bonus over prototypes (or as many random
     groups) needs the set's sf and prototypes whatever the method."""
     method = get_method(name)
     counts = needs_counts_set(hyper)
     needs = set(method.needs) | ({"set", "sf"} if counts else set())
+    fb = open_fb(method.name, fb_path) if "fb" in needs else None
+    needs.discard("fb")
+    if fb_path is not None and fb is None:
+        console.print(f"[yellow]note:[/yellow] --method {method.name} does not use --fb "
+                      f"{fb_path}", highlight=False, soft_wrap=True)
     if not needs:
-        return Pretrained()
+        return fb or Pretrained()
     if set_path is None and not method.needs:
         raise EscError(f"--hp bonus_over={hyper.bonus_over} needs --set: the set whose "
                        "prototypes the bonus counts over (bonus_over=view needs none)")
@@ -48,7 +55,7 @@ def open_pretrained(name: str, set_path: Path | None, hyper=None) -> Pretrained:
         console.print(f"[yellow]note:[/yellow] the set's dataset ({dataset_ref['id'][:12]}) is "
                       f"not here; {method.name} does not need it (er does)", highlight=False,
                       soft_wrap=True)
-    pieces = Pretrained()
+    pieces = fb or Pretrained()
     if "sf" in needs:
         from esc_cli.pretrain.embodied_set import load_set
         from esc_cli.pretrain.projection import Projection
@@ -66,3 +73,14 @@ def open_pretrained(name: str, set_path: Path | None, hyper=None) -> Pretrained:
     if "dataset" in needs:
         pieces.dataset = pieces.inputs["dataset"] = sf_art.input_artifact("dataset")
     return pieces
+
+
+def open_fb(method: str, fb_path: str | Path | None) -> Pretrained:
+    """The frozen F and B of ``--fb`` (an fb artifact, esc train-fb)."""
+    if fb_path is None:
+        raise EscError(f"--method {method} needs --fb: the path of an fb artifact (esc "
+                       "train-fb; --steps 0 makes its untrained control)")
+    from esc_cli.pretrain.fb import load_fb
+
+    art = open_artifact(Path(fb_path), kind="fb")
+    return Pretrained(inputs={"fb": art}, fb=load_fb(art, "cpu"))

@@ -35,6 +35,9 @@ class FinetuneConfig:
     boxes: int | None = option(None, "put-near: coloured boxes (default 1).")
     max_episode_steps: int | None = option(None, "Built-in tasks: steps per episode (default "
                                                  "100).")
+    # dqn-fb's pre-trained F and B; recorded as the run's input (its id), not as a path
+    fb: str | None = option(None, "An fb artifact (esc train-fb): the F and B dqn-fb reuses.",
+                            show_default=False)
     # overrides of the method's defaults, given as --hp NAME=VALUE
     hyper: dict = option(
         help="Override a hyperparameter, NAME=VALUE (repeatable; see docs/methods/).",

@@ -8,6 +8,7 @@ from esc_cli.methods import core
 from esc_cli.methods.core import Method
 from esc_cli.methods.dqn import DQN
 from esc_cli.methods.dqn_embodied import DQNEmbodied
+from esc_cli.methods.dqn_fb import DQNFB
 from esc_cli.methods.dqn_no_text import DQNNoText
 from esc_cli.methods.dqn_vae import DQNVAE
 from esc_cli.methods.er import ER
@@ -20,6 +21,7 @@ METHODS: dict[str, type[Method]] = {m.name: m for m in (
     ER,
     DQNVAE,
     DQNNoText,
+    DQNFB,
     Random,
 )}
 PAPER_METHODS = tuple(name for name, m in METHODS.items() if m.in_paper)  # the paper's five
@@ -45,4 +47,4 @@ def make_hyper(method: str, overrides: dict | None = None):
 def needs_set(name: str) -> bool:
     """Whether method ``name`` needs pre-trained pieces (found through --set); False for a
     name that is not a method (the caller refuses it with :func:`get_method`)."""
-    return name in METHODS and bool(METHODS[name].needs)
+    return name in METHODS and bool(set(METHODS[name].needs) - {"fb"})  # fb: from --fb

@@ -192,6 +192,9 @@ def _load(file: Path, set_path: Path | None, dir: Path | None, tasks_override: d
     controls = check_keys(data, fail)
     name, tasks, arms = data["name"], data["tasks"], data["arms"]
     root = file.parent
+    for table in (data, *tasks.values(), *arms.values()):  # an fb path, as set's: from the file
+        if "fb" in table:
+            table["fb"] = os.path.normpath(root / table["fb"])
     study_dir = (Path(dir) if dir is not None
                  else Path(os.path.normpath(root / data.get("dir", name))))
     for task, table in tasks.items():  # the name first (a registered id takes no sizes)
@@ -301,8 +304,11 @@ def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
         raise fail(f"{task}/{arm}", f"hp bonus_over = \"{hyper.bonus_over}\" counts over a "
                    "set's prototypes: give the study a set = \"path/to/set\"")
     set_path = set_art.path if set_art is not None and uses_set else None
-    run_id = "" if set_pending else artifact_id("run", manifest_config,
-                                                 input_ids(method, set_art, hyper))
+    try:
+        ids = {} if set_pending else input_ids(method, set_art, hyper, config.fb)
+    except EscError as err:
+        raise fail(f"{task}/{arm}", as_keys(str(err))) from None
+    run_id = "" if set_pending else artifact_id("run", manifest_config, ids)
     return config, manifest_config, run_id, set_path
 
 
@@ -328,15 +334,23 @@ def _hp_text(value):
     return str(value).lower() if isinstance(value, bool) else str(value)
 
 
-def input_ids(method: str, set_art: Artifact | None, hyper=None) -> dict[str, str]:
+def input_ids(method: str, set_art: Artifact | None, hyper=None,
+              fb: str | None = None) -> dict[str, str]:
     """The input ids a run of ``method`` (with ``hyper``) records (as
     :func:`esc_cli.downstream.pretrained.open_pretrained` opens them), read from the set's
     lineage: the vae and dataset need not be here. A count bonus over prototypes (or as many
-    random groups) adds the set and its sf, whatever the method."""
+    random groups) adds the set and its sf, whatever the method; dqn-fb's ``fb`` is its own."""
     counts = hyper is not None and needs_counts_set(hyper)
     needs = set(get_method(method).needs) | ({"set", "sf"} if counts else set())
+    ids = {}
+    if "fb" in needs:
+        if fb is None:
+            raise EscError(f"--method {method} needs --fb: the path of an fb artifact (esc "
+                           "train-fb)")
+        ids["fb"] = open_artifact(Path(fb), kind="fb").id
+        needs.discard("fb")
     if not needs:
-        return {}
+        return ids
     sf = set_art.input_artifact("sf")
-    ids = {"set": set_art.id, "sf": sf.id} if "sf" in needs else {}
+    ids |= {"set": set_art.id, "sf": sf.id} if "sf" in needs else {}
     return ids | {piece: sf.inputs[piece]["id"] for piece in ("vae", "dataset") if piece in needs}

@@ -1,0 +1,147 @@
+"""``dqn-fb``: DQN on pre-trained forward-backward representations (Touati & Ollivier,
+NeurIPS 2021; Touati, Rapin & Ollivier, ICLR 2023), F and B from ``esc train-fb --fb``
+(with ``--conservative vc``, VC-FB: Jeen, Bewley & Cullen, NeurIPS 2024).
+
+F(x, a, z)^T z is the value of the policy pi_z the reward-free data trained for the task
+vector z. Each seed infers its own z from the task's rewards it has seen, renewed at every
+rewarded step (the bonus never enters):
+
+    z = sqrt(d) normalize(sum_t r_t B(x'_t))     (0 until the first reward)
+
+and acts on
+
+    Q(x, a) = min_k F_k(x, a, z)^T z + h(x, z_text, a)
+
+where h is a DQN head on the view and the text, zero at the start, trained with the
+protocol's target (n-step, Double, Huber: :class:`~esc_cli.methods.dqn.DQN`'s) while F and B
+stay frozen. ``fb_adapt`` says what adapts online:
+
+- ``residual``: z and the head h;
+- ``z_only``: z alone, h stays 0 (the adaptation of z alone, as Sikchi et al. 2025 argue);
+- ``none``: zero-shot: z from the rewards of the first ``learning_starts`` steps (the uniform
+  random warm-up), then fixed; nothing trains.
+
+The control is this method with F and B untrained (``esc train-fb --steps 0``): the same
+architecture and z inference, without the pre-training.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from esc_cli.methods.core import Setup, check_choice
+from esc_cli.methods.dqn import DQN, DQNHyper
+from esc_cli.pretrain.fbnets import task_vector
+from esc_cli.pretrain.networks import one_hot_view
+from esc_cli.rl.qnets import TextInput
+
+FB_ADAPT = ("residual", "z_only", "none")
+
+
+@dataclass(frozen=True)
+class FBHyper(DQNHyper):
+    """``dqn-fb``: DQN's, and what adapts online."""
+
+    fb_adapt: str = "residual"  # residual (z and the head), z_only (z alone), none (zero-shot)
+
+    def check(self) -> None:
+        super().check()
+        check_choice("fb_adapt", self.fb_adapt, FB_ADAPT)
+
+
+class FBInput(NamedTuple):
+    """dqn-fb's input: the head's (DQN's [x, z_text]) and the views' one-hot codes, F's."""
+
+    head: torch.Tensor | TextInput
+    onehot: torch.Tensor  # (N, B, 980)
+
+
+class DQNFB(DQN):
+    name = "dqn-fb"
+    Hyper = FBHyper
+    needs = ("fb",)
+    in_paper = False  # a method from the field, not one of the paper's five
+    rate = 600
+    cite = ("Touati & Ollivier, NeurIPS 2021; Touati, Rapin & Ollivier, ICLR 2023; VC-FB: "
+            "Jeen, Bewley & Cullen, NeurIPS 2024")
+    summary = ("Q = F(x, a, z)^T z of pre-trained forward-backward maps, z inferred from the "
+               "rewards seen, plus a DQN head on [x, z_text]")
+
+    def __init__(self, hyper: FBHyper, setup: Setup):
+        super().__init__(hyper, setup)
+        self.fb = setup.pretrained.fb.requires_grad_(False)
+        with torch.no_grad():  # the head starts at 0: Q is F^T z alone
+            self.q.layers[-1].weight.zero_()
+            self.q.layers[-1].bias.zero_()
+        self.sync_targets()
+        n, d = len(setup.seeds), self.fb.z_dim
+        self.reward_b = torch.zeros(n, d)  # sum_t r_t B(x'_t), per seed
+        self.rewarded = torch.zeros(n, dtype=torch.long)  # rewarded steps summed in
+
+    @property
+    def task_z(self) -> torch.Tensor:
+        return task_vector(self.reward_b)  # (N, d)
+
+    def observe(self, step: int, next_ids, rewards) -> None:
+        if self.hyper.fb_adapt == "none" and step >= self.hyper.learning_starts:
+            return  # zero-shot: z is fixed after the warm-up
+        for i in np.flatnonzero(rewards):
+            view = self.views.views[int(next_ids[i])][None]  # (1, 7, 7, 3)
+            with torch.no_grad():
+                self.reward_b[i] += float(rewards[i]) * self.fb.backward_map(one_hot_view(view))[0]
+            self.rewarded[i] += 1
+
+    # -- inputs and values ---------------------------------------------------------------
+    def inputs(self, obs_views, obs_ids, text_ids) -> FBInput:
+        views = obs_views if obs_views is not None else self.views.views[obs_ids]
+        onehot = one_hot_view(views.flatten(0, 1)).view(*views.shape[:2], -1)
+        return FBInput(super().inputs(obs_views, obs_ids, text_ids), onehot)
+
+    def fb_values(self, onehot: torch.Tensor) -> torch.Tensor:
+        """min_k F_k(x, ., z)^T z (N, B, 6), seed by seed with its own z (so a seed's numbers
+        do not depend on the others); 0 for a seed with no reward yet."""
+        z = self.task_z
+        out = torch.zeros(*onehot.shape[:2], self.q.layers[-1].bias.shape[-1])
+        with torch.no_grad():
+            for i in self.rewarded.nonzero().flatten().tolist():
+                out[i] = self.fb.q(onehot[i], z[i].expand(onehot.shape[1], -1))
+        return out
+
+    def q_values(self, inputs: FBInput, net=None) -> torch.Tensor:
+        return self.fb_values(inputs.onehot) + (net or self.q)(inputs.head)
+
+    def next_values(self, batch: dict):
+        """As DQN's, with F^T z at x' computed once for the target and the online head."""
+        nxt = batch["next_input"]
+        fb_next = self.fb_values(nxt.onehot)
+        q_next = fb_next + self.q_target(nxt.head)
+        best = None
+        if self.hyper.double:
+            best = (fb_next + self.q(nxt.head)).argmax(dim=-1, keepdim=True)  # (N, B, 1)
+        return q_next, best, batch.get("discount", self.hyper.gamma)
+
+    def update(self, batch: dict, step: int = 0) -> dict[str, float]:
+        if self.hyper.fb_adapt != "residual":
+            return {}  # z_only, none: the head never trains
+        return super().update(batch, step)
+
+    # -- checkpoints and weights ---------------------------------------------------------
+    def state(self) -> dict:
+        return {**super().state(), "fb_task": {"reward_b": self.reward_b.clone(),
+                                               "rewarded": self.rewarded.clone()}}
+
+    def load_state(self, state: dict) -> None:
+        state = dict(state)
+        task = state.pop("fb_task")
+        self.reward_b, self.rewarded = task["reward_b"].clone(), task["rewarded"].clone()
+        super().load_state(state)
+
+    def weights(self) -> dict[str, torch.Tensor]:
+        return {**super().weights(), "fb_z": self.task_z.contiguous()}
+
+    def metrics(self) -> dict:
+        return {"fb_rewarded_steps_mean": round(float(self.rewarded.float().mean()), 3)}
