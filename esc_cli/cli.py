@@ -281,7 +281,7 @@ Task, RoomSize, Boxes, MaxEpisodeSteps = (
 
 @app.command()
 @user_errors
-@writes_artifact("set_")
+@writes_artifact("set_", "fb")
 def diagnose(
     set_: Annotated[Path, typer.Option("--set", help="A set artifact (esc build-set); its sf "
                                        "and vae are found through its lineage.")],
@@ -296,10 +296,14 @@ def diagnose(
     seed: Annotated[int, typer.Option(help="Seed of the replay, the episodes and the random "
                                       "groups.")] = 0,
     threads: Annotated[int, typer.Option(help="Torch threads.")] = 1,
+    fb: Annotated[Path | None, typer.Option(
+        "--fb", help="An fb artifact (esc train-fb): also score its zero-shot policy, z from "
+        "the replay's first 20 rewarded episodes (fb_zero_shot).")] = None,
     *,
     output: Output,
 ) -> None:
-    """Can this set carry value for this task? Coverage, value alignment, offline Algorithm 2."""
+    """Can this set carry value for this task? Coverage, value alignment, offline Algorithm 2
+    (and, with --fb, forward-backward's zero-shot policy)."""
     from esc_cli.analysis import diagnose as stage
 
     config = stage.DiagnoseConfig(task=task, episodes=episodes, replay_episodes=replay_episodes,
@@ -308,7 +312,7 @@ def diagnose(
     if threads < 1:
         raise EscError(f"--threads {threads}: must be at least 1")
     artifact, skipped = stage.diagnose(config, set_, out=output.out, force=output.force,
-                                       quiet=output.as_json, threads=threads)
+                                       quiet=output.as_json, threads=threads, fb_path=fb)
     output.report(artifact, skipped)
     if not output.as_json:
         console.print(stage.read_report(artifact), markup=False, highlight=False,

@@ -284,3 +284,42 @@ def test_diagnosis_screens_splitting_prototypes_offline(tiny_set, tmp_path):
         assert m[f"value_r2_{name}"] >= m["value_r2_prototype"] - 1e-9
         assert m["prototypes_hit"] <= m[f"groups_hit_{name}"] <= 2 * m["prototypes_hit"]
     assert "split at its V_proj targets' median (ours)" in dg.read_report(art)
+
+
+# -- forward-backward's zero-shot policy (--fb) ----------------------------------------------
+def test_fb_zero_shot_is_scored_beside_the_random_policy(tiny_set, tiny_fb, tmp_path):
+    out = tmp_path / "d"
+    args = ["--set", tiny_set.path, "--task", "put-near", "--episodes", 20,
+            "--replay-episodes", 60, "--max-episode-steps", 100]
+    result = invoke(*args, "--fb", tiny_fb[0].path, "--out", out, "--json")
+    assert result.exit_code == 0, result.output
+    m = json.loads(result.output)["metrics"]
+    assert 0 <= m["fb_zero_shot"] <= 1 and 0 < m["fb_zero_shot_rewarded_episodes"] <= 20
+    assert open_artifact(out).inputs["fb"]["id"] == tiny_fb[0].id
+    assert "fb_zero_shot" in (out / dg.REPORT_FILE).read_text()
+    plain = invoke(*args, "--out", tmp_path / "plain", "--json")  # without --fb: as before
+    assert "fb_zero_shot" not in json.loads(plain.output)["metrics"]
+    assert "fb" not in open_artifact(tmp_path / "plain").inputs
+    refused = invoke(*args, "--fb", tiny_set.path, "--out", tmp_path / "bad")
+    assert_refused(refused, "is a set artifact, but an fb artifact is needed", tmp_path / "bad")
+
+
+def test_fb_task_vector_sums_the_first_rewarded_episodes(tiny_set, tiny_fb):
+    """z from the rewarded transitions of the first 20 rewarded episodes alone: a reward
+    in a later episode does not move it."""
+    from esc_cli.analysis.fbzeroshot import episode_of, infer_task
+    from esc_cli.pretrain.fb import load_fb
+    from esc_cli.pretrain.fbnets import task_vector
+    from esc_cli.pretrain.networks import one_hot_view
+
+    fb = load_fb(tiny_fb[0].path)
+    replay = replay_views(tiny_set, config(replay_episodes=60, max_episode_steps=100))
+    z, used = infer_task(fb, replay, episodes=2)
+    episode, rewarded = episode_of(replay), np.flatnonzero(replay.reward != 0)
+    first = np.unique(episode[rewarded])[:2]
+    rows = rewarded[np.isin(episode[rewarded], first)]
+    views = replay.views.views[torch.from_numpy(replay.state_view[replay.next_state[rows]])]
+    b = fb.backward_map(one_hot_view(views)).detach()
+    expected = task_vector((torch.from_numpy(replay.reward[rows]).float()[:, None] * b).sum(0))
+    assert used == 2 and torch.allclose(z, expected)
+    assert episode[0] == 0 and episode[-1] == 59  # 60 episodes, numbered from where each ends

@@ -187,6 +187,8 @@ MD_ROWS = (
     ("offline_success_random_groups", "V_proj over random groups"),
     ("offline_success_identity", "V_proj over one group per pair"),
     ("random_policy_success", "the uniform-random policy (the replay's episodes)"),
+    ("fb_zero_shot", "FB's zero-shot pi_z, z from the replay's first 20 rewarded episodes"),
+    ("fb_zero_shot_rewarded_episodes", "rewarded episodes z was inferred from"),
     *((f"offline_success_{name}_k{k}", f"{label}, {k} sweeps")
       for k in SHAPING_SWEEPS for name, label in (
           ("q", "tabular Q-iteration, unshaped"),
@@ -241,20 +243,23 @@ def open_inputs(set_path: Path) -> tuple[Artifact, Artifact, Artifact]:
 
 
 def diagnose(config: DiagnoseConfig, set_path: Path, out: Path | None = None,
-             force: bool = False, quiet: bool = False, threads: int = 1
-             ) -> tuple[Artifact, bool]:
-    """Run the stage; returns the diagnosis artifact and whether it already existed."""
+             force: bool = False, quiet: bool = False, threads: int = 1,
+             fb_path: Path | None = None) -> tuple[Artifact, bool]:
+    """Run the stage; returns the diagnosis artifact and whether it already existed.
+    ``fb_path``: an fb artifact whose zero-shot policy is scored too (``fb_zero_shot``)."""
     config.validate()
     spec = resolve_task(config.task, config.room_size, config.boxes, config.max_episode_steps)
     set_art, sf_art, vae_art = open_inputs(Path(set_path))
+    inputs = {"set": set_art, "sf": sf_art, "vae": vae_art}
+    if fb_path is not None:
+        inputs["fb"] = open_artifact(Path(fb_path), kind="fb")
     resolved = {**asdict(config), "task_params": spec.params()}
-    writer = ArtifactWriter("diagnosis", resolved, out=out, force=force,
-                            inputs={"set": set_art, "sf": sf_art, "vae": vae_art},
+    writer = ArtifactWriter("diagnosis", resolved, out=out, force=force, inputs=inputs,
                             runtime={"threads": threads})
     if (existing := writer.existing()) is not None:
         return existing, True
     with torch_threads(threads):
-        result = _diagnose(config, spec, set_art, sf_art, quiet)
+        result = _diagnose(config, spec, set_art, sf_art, quiet, inputs.get("fb"))
     writer.metrics = result["metrics"]
     partial = writer.begin()
     (partial / RESULT_FILE).write_text(json.dumps(result, indent=2) + "\n")
@@ -302,7 +307,7 @@ def _rounded(metrics: dict, solved: dict, seconds: dict, total: float) -> dict:
 
 
 def _diagnose(config: DiagnoseConfig, spec: TaskSpec, set_art: Artifact, sf_art: Artifact,
-              quiet: bool) -> dict:
+              quiet: bool, fb_art: Artifact | None = None) -> dict:
     from esc_cli.pretrain.embodied_set import load_set
     from esc_cli.pretrain.projection import Projection
     from esc_cli.pretrain.sf import load_sf
@@ -343,6 +348,12 @@ def _diagnose(config: DiagnoseConfig, spec: TaskSpec, set_art: Artifact, sf_art:
         split_gen = torch.Generator().manual_seed(split_seed)
         metrics |= split_offline(spec, tab, replay, reference, values, solved["embodied"],
                                  proto_groups, len(prototypes), split_gen, config)
+        if fb_art is not None:
+            from esc_cli.analysis.fbzeroshot import fb_zero_shot
+            from esc_cli.pretrain.fb import load_fb
+
+            metrics |= fb_zero_shot(load_fb(fb_art), spec, replay, config.episodes,
+                                    config.seed)
     seconds["evaluate"] = time.perf_counter() - t0 - sum(seconds.values())
     metrics = _rounded(metrics, solved, seconds, time.perf_counter() - t0)
     result = {"set_id": set_art.id, "config": {**asdict(config), "task_params": spec.params()},

@@ -309,20 +309,31 @@ def greedy_success(spec: TaskSpec, q: torch.Tensor, replay: FixedReplay, episode
     episodes (their own reset seeds). A state the replay never saw has Q = 0 for every
     action; ties are broken uniformly at random from one seeded stream, the same for every
     policy, so two equal tables act alike."""
-    env = TaskEnv(spec)
-    rng = seed_rng(seed, OFFLINE, OFFLINE_GREEDY)
     q = q.numpy()
     zeros = np.zeros(N_ACTIONS)
     index, view_rows = replay.state_index, replay.views.index
+
+    def values(view: np.ndarray, text: str) -> np.ndarray:
+        row = view_rows.get(view.tobytes())
+        state = index.get((row, text)) if row is not None else None
+        return q[state] if state is not None else zeros
+
+    return policy_success(spec, values, episodes, seed)
+
+
+def policy_success(spec: TaskSpec, values, episodes: int, seed: int) -> float:
+    """Success rate of the policy greedy on ``values(view, text)`` (6,) on ``episodes`` fresh
+    episodes (their own reset seeds); ties broken uniformly at random from one seeded
+    stream, the same for every policy."""
+    env = TaskEnv(spec)
+    rng = seed_rng(seed, OFFLINE, OFFLINE_GREEDY)
     successes = 0
     for episode in range(episodes):
         view, text = env.reset(seed=stream_seed(seed, OFFLINE, OFFLINE_GREEDY_RESET, episode))
         done, success = False, False
         while not done:
-            row = view_rows.get(view.tobytes())
-            state = index.get((row, text)) if row is not None else None
-            values = q[state] if state is not None else zeros
-            best = np.flatnonzero(values == values.max())
+            v = values(view, text)
+            best = np.flatnonzero(v == v.max())
             action = int(best[int(rng.random() * len(best))])
             view, text, _, term, trunc, info = env.step(action)
             done, success = term or trunc, bool(info["success"])
