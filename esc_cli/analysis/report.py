@@ -191,6 +191,15 @@ def read_summary(report: Artifact) -> dict:
     return json.loads((report.path / "summary.json").read_text())
 
 
+def holds_every_field(report: Artifact) -> bool:
+    """Whether a report's summary has every field this esc writes: each learning method's
+    ``p_reach`` beside dqn (a report made before P(reach) existed has none)."""
+    methods = read_summary(report)["methods"]
+    if BASELINE not in methods:
+        return True
+    return all("p_reach" in s for name, s in methods.items() if name not in (BASELINE, RANDOM))
+
+
 def against_dqn_reach(methods: dict[str, MethodCurves], summaries: dict, config: EvalConfig
                       ) -> None:
     """Each learning method's ``steps_to_dqn_final`` (the first evaluation where its mean
@@ -286,8 +295,10 @@ def evaluate(
         if not replace:
             raise
         writer, existing = writer_for(True), None
-    if existing is not None:
+    if existing is not None and holds_every_field(existing):
         return existing, True
+    if existing is not None:  # the same runs and rule, summarised by an esc that wrote
+        writer = writer_for(True)  # fewer fields (no P(reach)): summarised again
     summary = summarize(task, methods, config)
     method_summaries = summary["methods"]
     partial = writer.begin()
