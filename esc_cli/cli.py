@@ -30,6 +30,7 @@ from esc_cli.clicommon import (
     user_errors,
     writes_artifact,
 )
+from esc_cli.clifb import train_fb
 from esc_cli.climinari import export_app, import_app
 from esc_cli.clistudy import study_app
 from esc_cli.downstream.protocol import DEFAULT_PROTOCOL, expand, parse_epsilons
@@ -50,6 +51,7 @@ app = typer.Typer(
 app.add_typer(export_app, name="export")
 app.add_typer(import_app, name="import")
 app.add_typer(study_app, name="study")
+app.command("train-fb")(train_fb)
 
 
 @app.command()
@@ -279,7 +281,7 @@ Task, RoomSize, Boxes, MaxEpisodeSteps = (
 
 @app.command()
 @user_errors
-@writes_artifact("set_")
+@writes_artifact("set_", "fb")
 def diagnose(
     set_: Annotated[Path, typer.Option("--set", help="A set artifact (esc build-set); its sf "
                                        "and vae are found through its lineage.")],
@@ -294,10 +296,14 @@ def diagnose(
     seed: Annotated[int, typer.Option(help="Seed of the replay, the episodes and the random "
                                       "groups.")] = 0,
     threads: Annotated[int, typer.Option(help="Torch threads.")] = 1,
+    fb: Annotated[Path | None, typer.Option(
+        "--fb", help="An fb artifact (esc train-fb): also score its zero-shot policy, z from "
+        "the replay's first 20 rewarded episodes (fb_zero_shot).")] = None,
     *,
     output: Output,
 ) -> None:
-    """Can this set carry value for this task? Coverage, value alignment, offline Algorithm 2."""
+    """Can this set carry value for this task? Coverage, value alignment, offline Algorithm 2
+    (and, with --fb, forward-backward's zero-shot policy)."""
     from esc_cli.analysis import diagnose as stage
 
     config = stage.DiagnoseConfig(task=task, episodes=episodes, replay_episodes=replay_episodes,
@@ -306,7 +312,7 @@ def diagnose(
     if threads < 1:
         raise EscError(f"--threads {threads}: must be at least 1")
     artifact, skipped = stage.diagnose(config, set_, out=output.out, force=output.force,
-                                       quiet=output.as_json, threads=threads)
+                                       quiet=output.as_json, threads=threads, fb_path=fb)
     output.report(artifact, skipped)
     if not output.as_json:
         console.print(stage.read_report(artifact), markup=False, highlight=False,
