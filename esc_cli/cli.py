@@ -31,6 +31,7 @@ from esc_cli.clicommon import (
     writes_artifact,
 )
 from esc_cli.clifb import train_fb
+from esc_cli.cliidm import train_idm
 from esc_cli.climinari import export_app, import_app
 from esc_cli.clistudy import study_app
 from esc_cli.downstream.protocol import DEFAULT_PROTOCOL, expand, parse_epsilons
@@ -52,6 +53,7 @@ app.add_typer(export_app, name="export")
 app.add_typer(import_app, name="import")
 app.add_typer(study_app, name="study")
 app.command("train-fb")(train_fb)
+app.command("train-idm")(train_idm)
 
 
 @app.command()

@@ -23,8 +23,8 @@ from pathlib import Path
 from typing import Any
 
 # Bump a kind's schema when the layout of what it stores changes.
-SCHEMAS: dict[str, int] = {"dataset": 1, "vae": 1, "sf": 1, "fb": 1, "set": 1, "run": 1,
-                           "report": 1, "diagnosis": 1}
+SCHEMAS: dict[str, int] = {"dataset": 1, "vae": 1, "sf": 1, "fb": 1, "idm": 1, "set": 1,
+                           "run": 1, "report": 1, "diagnosis": 1}
 MANIFEST = "manifest.json"
 PARTIAL_MARK = "partial.json"
 HASH = "blake2b"  # the files' hash: hashlib.blake2b, 32-byte digest, hex
@@ -85,7 +85,7 @@ def damaged(path: Path, what: str, rebuild: str = "build it again") -> EscError:
 
 
 REBUILD = {"dataset": "collect it again", "vae": "train it again", "sf": "train it again",
-           "fb": "train it again",
+           "fb": "train it again", "idm": "train it again",
            "set": "build it again", "run": "run finetune again", "report": "run eval again",
            "diagnosis": "run diagnose again"}
 

@@ -31,8 +31,9 @@ from esc_cli.base.artifacts import MANIFEST, PARTIAL_MARK, SCHEMAS, EscError, in
 PARTIAL = re.compile(r"\.(?P<name>.+)\.partial")
 STATUS_STYLE = {"complete": "", "incomplete": "yellow", "damaged": "red"}
 # stages whose same command goes on from a checkpoint only when told to
-NEEDS_RESUME_FLAG = ("train-vae", "train-sf", "train-fb", "finetune")
+NEEDS_RESUME_FLAG = ("train-vae", "train-sf", "train-fb", "train-idm", "finetune")
 STAGE_OF = {"dataset": "collect", "vae": "train-vae", "sf": "train-sf", "fb": "train-fb",
+            "idm": "train-idm",
             "set": "build-set",
             "run": "finetune", "report": "eval", "diagnosis": "diagnose"}
 
@@ -186,6 +187,7 @@ CONFIG_WORDS = {
     "dataset": _dataset_config,
     "vae": lambda c, m: f"d={c['latent_dim']}, {count(c['steps'])} steps",
     "fb": lambda c, m: (f"d={c['z_dim']}, {c['conservative']}, {count(c['steps'])} steps"),
+    "idm": lambda c, m: f"d={c['dim']}, {count(c['steps'])} steps",
     "sf": lambda c, m: (f"λu={c['lambda_u']:g} λl={c['lambda_l']:g}, "
                         f"{count(c['steps'])} steps"),
     "set": lambda c, m: f"K={c['k']}",
@@ -197,6 +199,8 @@ METRIC_WORDS = {
     "dataset": lambda c, m: f"{count(m['samples'])} samples",
     "vae": lambda c, m: f"elbo {m['elbo']:.2f}",
     "fb": lambda c, m: f"fb loss {m['train_fb_last']:.3f}" if "train_fb_last" in m else "",
+    "idm": lambda c, m: (f"action accuracy {m['train_accuracy_last']:.2f} "
+                         f"(chance {m['chance']:.2f})"),
     "sf": lambda c, m: (f"probe {m['domain_probe_accuracy']:.2f} "
                         f"(chance {m['chance']:.2f})"),
     "set": lambda c, m: f"inertia/sample {m['inertia_per_sample']:.3g}",

@@ -183,7 +183,7 @@ def prepare_run(config: FinetuneConfig, set_path: Path | None, out: Path | None,
         console.print(f"[yellow]note:[/yellow] --method {method.name} has no network: it ignores "
                       f"--set {set_path}", highlight=False, soft_wrap=True)
         set_path = None
-    pretrained = open_pretrained(config.method, set_path, hyper, config.fb)
+    pretrained = open_pretrained(config.method, set_path, hyper, config.fb, config.idm)
     if config.protocol is not None:
         runtime = {**runtime, "protocol": config.protocol}
     writer = ArtifactWriter("run", run_config(config, spec, hyper), inputs=pretrained.inputs,

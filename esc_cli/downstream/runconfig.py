@@ -38,6 +38,9 @@ class FinetuneConfig:
     # dqn-fb's pre-trained F and B; recorded as the run's input (its id), not as a path
     fb: str | None = option(None, "An fb artifact (esc train-fb): the F and B dqn-fb reuses.",
                             show_default=False)
+    # E3B's pre-trained inverse-dynamics encoder (bonus_over=e3b-idm); an input, as fb
+    idm: str | None = option(None, "An idm artifact (esc train-idm): the encoder "
+                                   "bonus_over=e3b-idm reads.", show_default=False)
     # overrides of the method's defaults, given as --hp NAME=VALUE
     hyper: dict = option(
         help="Override a hyperparameter, NAME=VALUE (repeatable; see docs/methods/).",

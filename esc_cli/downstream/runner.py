@@ -17,6 +17,9 @@ from esc_cli.methods.core import Setup
 from esc_cli.methods.registry import get_method
 from esc_cli.pretrain.domains import N_ACTIONS, VIEW
 from esc_cli.rl.bonus import CountBonus, needs_counts_set
+from esc_cli.rl.e3b import EllipticalBonus, is_e3b
+from esc_cli.rl.e3b import encoder as e3b_encoder
+from esc_cli.rl.prior import needs_prior
 from esc_cli.rl.replay import Replay
 from esc_cli.rl.schedules import epsilon
 from esc_cli.rl.tables import ViewTable, sf_projector
@@ -34,18 +37,23 @@ class Runner:
         features = method.features(hyper, pretrained)
         if needs_counts_set(hyper) and hyper.bonus_over == "prototype":
             features["protos"] = sf_projector(pretrained.sf, pretrained.projection)
-        self.bonus = None
-        if hyper.bonus > 0:  # a variant of ours: the count bonus (esc_cli.rl.bonus)
-            groups = (len(pretrained.projection.prototypes) if needs_counts_set(hyper)
-                      else None)
-            self.bonus = CountBonus(hyper, self.seeds, groups)
+        if is_e3b(hyper):
+            features["e3b"] = e3b_encoder(hyper, pretrained)
         self.views = ViewTable(features)
         self.texts = TextTable() if method.text else None
         self.envs = [TaskEnv(spec) for _ in range(n)]
         mission = ""  # the task's mission, for pre-training data that has no text of its own
-        if "dataset" in method.needs:
+        if "dataset" in method.needs or needs_prior(hyper):
             mission = self.envs[0].reset(seed=0)[1].rsplit(" and I have ", 1)[0]
         self.views.ids(np.zeros((1, VIEW, VIEW, 3), np.uint8))  # featurise once: sizes known
+        self.bonus = None
+        if is_e3b(hyper):  # E3B's elliptical episodic bonus (esc_cli.rl.e3b)
+            self.bonus = EllipticalBonus(hyper, self.seeds, lambda: self.views.values["e3b"],
+                                         int(self.views.values["e3b"].shape[1]))
+        elif hyper.bonus > 0:  # a variant of ours: the count bonus (esc_cli.rl.bonus)
+            groups = (len(pretrained.projection.prototypes) if needs_counts_set(hyper)
+                      else None)
+            self.bonus = CountBonus(hyper, self.seeds, groups)
         self.agent = method(hyper, Setup(self.seeds, self.views, self.texts, pretrained,
                                          config.precision, mission))
         self.learns_returns = method.replay_returns(hyper)

@@ -19,9 +19,10 @@ if TYPE_CHECKING:
     from esc_cli.rl.tables import ViewTable
     from esc_cli.rl.text import TextTable
 
-# the pre-trained pieces a method can need, each opened through --set's lineage but "fb"
-# (given by --fb); "sf" also loads the set's prototypes (the projection Pi)
-PIECES = ("set", "sf", "vae", "dataset", "fb")
+# the pre-trained pieces a method can need, each opened through --set's lineage but
+# FLAG_PIECES; "sf" also loads the set's prototypes (the projection Pi)
+PIECES = ("set", "sf", "vae", "dataset", "fb", "idm")
+FLAG_PIECES = ("fb", "idm")  # given by their own flags (--fb, --idm), not --set's lineage
 
 
 class Setup(NamedTuple):
@@ -65,6 +66,25 @@ class Method:
     def replay_returns(cls, hyper) -> bool:
         """Whether the replay keeps each row's return-to-go (closed at each episode's end)."""
         return False
+
+
+def hyper_needs(hyper) -> set[str]:
+    """The pre-trained pieces a run needs beyond its method's own, from its --hp values: a
+    count bonus over prototypes (or as many random groups) the set and its sf, prior data
+    the dataset, E3B over the VAE (or its shape) the vae, over the inverse-dynamics encoder
+    the idm."""
+    from esc_cli.rl.bonus import needs_counts_set
+    from esc_cli.rl.e3b import is_e3b
+    from esc_cli.rl.prior import needs_prior
+
+    if hyper is None:
+        return set()
+    needs = {"set", "sf"} if needs_counts_set(hyper) else set()
+    if needs_prior(hyper):
+        needs.add("dataset")
+    if is_e3b(hyper):  # e3b-random: the VAE's shape at random weights
+        needs.add("idm" if hyper.bonus_over == "e3b-idm" else "vae")
+    return needs
 
 
 def make_hyper(cls: type, method: str, overrides: dict | None = None):

@@ -27,6 +27,7 @@ from esc_cli.methods.core import Method, Setup, check_at_least, check_choice
 from esc_cli.pretrain.domains import N_ACTIONS
 from esc_cli.rl.bonus import BONUS_OVER, BONUS_SCOPES
 from esc_cli.rl.encodings import OBS_ENCODINGS, encode_views, encoded_size
+from esc_cli.rl.prior import PRIOR_REWARDS, PriorMix, merged, needs_prior, prior_rows
 from esc_cli.rl.qnets import BatchedMLP, TextInput, clip_grad_norm_per_seed, per_seed_loss
 from esc_cli.rl.replay import Replay
 from esc_cli.rl.text import TEXT_DIM
@@ -62,6 +63,11 @@ class DQNHyper:
     bonus_steps: int = added(0)  # kappa falls linearly to 0 by this env step (0: constant)
     bonus_over: str = added("prototype")  # what N counts: prototype, random or view
     bonus_scope: str = added("run")  # N over the whole run, or restarted every episode
+    e3b_lambda: float = added(0.1)  # bonus_over=e3b-*: E3B's ridge, C_0 = lambda I
+    # prior data mixed into each batch as RLPD and ExPLORe mix it (esc_cli.rl.prior)
+    prior_ratio: float = added(0.0)  # share of --set's dataset rows per batch (er's 0: union)
+    prior_reward: str = added("zero")  # the prior rows' reward: zero, model or model+rnd
+    layer_norm: bool = added(False)  # RLPD's LayerNorm before each ReLU of Q
 
     def check(self) -> None:
         check_at_least(self, ("buffer_size", "batch_size", "train_frequency",
@@ -91,6 +97,25 @@ class DQNHyper:
                 raise EscError(f"--hp {name}={value}: must be 0 (off) or more")
         check_choice("bonus_over", self.bonus_over, BONUS_OVER)
         check_choice("bonus_scope", self.bonus_scope, BONUS_SCOPES)
+        if not (math.isfinite(self.e3b_lambda) and self.e3b_lambda > 0):
+            raise EscError(f"--hp e3b_lambda={self.e3b_lambda}: must be positive")
+        self.check_prior()
+
+    def check_prior(self) -> None:
+        if not (math.isfinite(self.prior_ratio) and 0 <= self.prior_ratio <= 1):
+            raise EscError(f"--hp prior_ratio={self.prior_ratio}: must be in [0, 1] (the share "
+                           "of each batch from the pre-training dataset; 0: none)")
+        check_choice("prior_reward", self.prior_reward, PRIOR_REWARDS)
+        if self.prior_reward != "zero" and self.prior_ratio == 0:
+            raise EscError(f"--hp prior_reward={self.prior_reward} labels prior data: give "
+                           "--hp prior_ratio above 0 (and --set, whose dataset it draws from)")
+        if self.prior_reward != "zero" and prior_rows(self.prior_ratio, self.batch_size) == \
+                self.batch_size:
+            raise EscError(f"--hp prior_reward={self.prior_reward} fits its labels on the "
+                           "seed's own rows: keep prior_ratio below 1")
+        if self.prior_ratio > 0 and getattr(self, "v_target", "bootstrap") == "return":
+            raise EscError("--hp prior_ratio: dataset rows have no return-to-go; not with "
+                           "v_target=return")
 
 
 # -- the target ----------------------------------------------------------------------------
@@ -124,9 +149,11 @@ class DQN(Method):
         in_dim = self.x_dim() + (TEXT_DIM if self.texts is not None else 0)
         # precision: the matmuls' (esc_cli.rl.qnets); weights, Adam and targets stay float32
         self.q = BatchedMLP(len(setup.seeds), [in_dim, *hyper.hidden, N_ACTIONS], setup.seeds,
-                            setup.precision)
+                            setup.precision, hyper.layer_norm)
         self.q_target = copy.deepcopy(self.q)
         self.q_opt = torch.optim.Adam(self.q.parameters(), lr=hyper.learning_rate, fused=True)
+        self.prior = PriorMix(hyper, setup) if needs_prior(hyper) else None
+        self.extra_losses: dict[str, float] = {}  # the prior labels' (esc_cli.rl.prior)
 
     # -- inputs --------------------------------------------------------------------------
     def x_dim(self) -> int:
@@ -153,10 +180,18 @@ class DQN(Method):
 
     # -- the batch -----------------------------------------------------------------------
     def sample(self, replay: Replay, rngs: list[np.random.Generator]) -> dict:
-        """One batch (N, B) per seed from its own replay."""
-        rows = torch.from_numpy(np.stack([r.integers(0, replay.size, self.hyper.batch_size)
+        """One batch (N, B) per seed from its own replay; with ``prior_ratio``, its last
+        round(ratio * B) rows from the dataset (labelled as ``prior_reward`` says)."""
+        own_rows = self.hyper.batch_size if self.prior is None else self.prior.own
+        rows = torch.from_numpy(np.stack([r.integers(0, replay.size, own_rows)
                                           for r in rngs]))  # (N, B)
-        return self.batch(self.transitions(replay, rows))
+        own = self.transitions(replay, rows)
+        if self.prior is None:
+            return self.batch(own)
+        prior = self.prior.transitions(rngs, self.hyper.n_step)
+        one_step = own if self.hyper.n_step == 1 else replay.sample(rows)
+        self.extra_losses = self.prior.label(one_step, prior)
+        return self.batch(merged(own, prior))
 
     def transitions(self, replay: Replay, rows: torch.Tensor) -> dict[str, torch.Tensor]:
         """The seeds' own transitions at ``rows`` (N, B): one-step, or with ``n_step`` > 1
@@ -195,7 +230,7 @@ class DQN(Method):
         q_taken = self.q_values(batch["input"]).gather(-1, batch["action"][..., None]).squeeze(-1)
         q_loss = per_seed_loss(q_taken, y_q, self.hyper.loss)
         self.step_net(self.q, self.q_opt, q_loss)
-        losses = {"q_loss": q_loss.item() / len(batch["reward"])}
+        losses = {"q_loss": q_loss.item() / len(batch["reward"]), **self.extra_losses}
         return losses | self.update_second(batch, y_second)
 
     def update_second(self, batch: dict, target) -> dict[str, float]:
@@ -225,9 +260,15 @@ class DQN(Method):
             target.weights_changed()
 
     def state(self) -> dict:
-        return {name: part.state_dict() for name, part in self.parts().items()}
+        state = {name: part.state_dict() for name, part in self.parts().items()}
+        if self.prior is not None and self.prior.labels is not None:
+            state["prior_labels"] = self.prior.labels.state()
+        return state
 
     def load_state(self, state: dict) -> None:
+        state = dict(state)
+        if "prior_labels" in state:
+            self.prior.labels.load_state(state.pop("prior_labels"))
         parts = self.parts()
         for name, part_state in state.items():
             parts[name].load_state_dict(part_state)

@@ -32,10 +32,14 @@ class ER(DQN):
 
     def __init__(self, hyper: ERHyper, setup: Setup):
         super().__init__(hyper, setup)
-        self.pretrain = PretrainData(setup.pretrained.dataset, setup.mission, setup.texts)
+        self.pretrain = (self.prior.data if self.prior is not None else
+                         PretrainData(setup.pretrained.dataset, setup.mission, setup.texts))
 
     def sample(self, replay: Replay, rngs: list[np.random.Generator]) -> dict:
-        """One batch (N, B) per seed: rows [0, m) are the dataset's, the rest the seed's own."""
+        """One batch (N, B) per seed: rows [0, m) are the dataset's, the rest the seed's own
+        (with ``prior_ratio`` above 0, that fixed share instead: DQN's mix)."""
+        if self.prior is not None:
+            return super().sample(replay, rngs)
         pre, m = self.pretrain, len(self.pretrain)
         rows = torch.from_numpy(np.stack([r.integers(0, replay.size + m, self.hyper.batch_size)
                                           for r in rngs]))  # (N, B)

@@ -23,9 +23,11 @@ import math
 
 import numpy as np
 
+from esc_cli.rl.e3b import E3B_OVER
 from esc_cli.rl.schedules import annealed
 
-BONUS_OVER = ("prototype", "random", "view")  # prototype and random need --set
+# prototype and random need --set; the e3b family is E3B's elliptical bonus (esc_cli.rl.e3b)
+BONUS_OVER = ("prototype", "random", "view", *E3B_OVER)
 BONUS_SCOPES = ("run", "episode")
 
 

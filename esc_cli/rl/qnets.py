@@ -181,11 +181,13 @@ class _TextFirstLayer(torch.autograd.Function):
 
 
 class BatchedMLP(nn.Module):
-    """N independent MLPs ``sizes[0] -> ... -> sizes[-1]`` with ReLU between layers."""
+    """N independent MLPs ``sizes[0] -> ... -> sizes[-1]`` with ReLU between layers (and, with
+    ``layer_norm``, LayerNorm before each ReLU, as RLPD's Q: Ball et al., ICML 2023)."""
 
-    def __init__(self, n: int, sizes: list[int], seeds: list[int], precision: str = "fp32"):
+    def __init__(self, n: int, sizes: list[int], seeds: list[int], precision: str = "fp32",
+                 layer_norm: bool = False):
         super().__init__()
-        self.n = n
+        self.n, self.layer_norm = n, layer_norm  # layer_norm: RLPD's, on each hidden layer
         self.layers = nn.ModuleList(
             BatchedLinear(n, a, b, [seed * 1000 + i for seed in seeds], precision)
             for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True))
@@ -198,6 +200,8 @@ class BatchedMLP(nn.Module):
             else:
                 x = layer(x)
             if i < len(self.layers) - 1:
+                if self.layer_norm:  # before the ReLU, without an affine part
+                    x = torch.nn.functional.layer_norm(x.float(), x.shape[-1:])
                 x = torch.relu(x)
         return x.float()  # bf16 layers hand on bfloat16; the output is float32 either way
 

@@ -120,7 +120,7 @@ class PretrainData:
 
     READ_ROWS = 1 << 16  # rows read and deduplicated at a time
 
-    def __init__(self, dataset: Artifact, mission: str, texts: TextTable):
+    def __init__(self, dataset: Artifact, mission: str, texts: TextTable | None):
         from esc_cli.base.data import iter_batches, open_dataset
 
         group = open_dataset(dataset)
@@ -148,7 +148,9 @@ class PretrainData:
         self.view_text = self._texts(self.views, mission, texts)  # (V,) int64 TextTable ids
 
     @staticmethod
-    def _texts(views: torch.Tensor, mission: str, texts: TextTable) -> torch.Tensor:
+    def _texts(views: torch.Tensor, mission: str, texts: TextTable | None) -> torch.Tensor:
+        if texts is None:  # a method without the text sensor: no text to give
+            return torch.zeros(len(views), dtype=torch.int64)
         carried = views[:, VIEW // 2, VIEW - 1, :2].numpy()  # (V, 2) object, colour
         codes, inverse = np.unique(carried, axis=0, return_inverse=True)
         strings = [f"{mission} {status_from_view(_cell_view(c))}" for c in codes]

@@ -68,11 +68,12 @@ from pathlib import Path
 
 from esc_cli.analysis.runlabels import run_label
 from esc_cli.base.artifacts import Artifact, EscError, artifact_id, open_artifact
+from esc_cli.downstream.pretrained import missing_set
 from esc_cli.downstream.protocol import DEFAULT_PROTOCOL, expand
 from esc_cli.downstream.runconfig import FinetuneConfig, run_config
 from esc_cli.envs import resolve_task
+from esc_cli.methods.core import FLAG_PIECES, hyper_needs
 from esc_cli.methods.registry import METHODS, get_method, make_hyper, needs_set
-from esc_cli.rl.bonus import needs_counts_set
 from esc_cli.runners.studykeys import (
     REPORTS_TEMPLATE,
     RUN_OPTIONS,
@@ -192,9 +193,10 @@ def _load(file: Path, set_path: Path | None, dir: Path | None, tasks_override: d
     controls = check_keys(data, fail)
     name, tasks, arms = data["name"], data["tasks"], data["arms"]
     root = file.parent
-    for table in (data, *tasks.values(), *arms.values()):  # an fb path, as set's: from the file
-        if "fb" in table:
-            table["fb"] = os.path.normpath(root / table["fb"])
+    for table in (data, *tasks.values(), *arms.values()):  # fb, idm paths: from the file
+        for key in FLAG_PIECES:
+            if key in table:
+                table[key] = os.path.normpath(root / table[key])
     study_dir = (Path(dir) if dir is not None
                  else Path(os.path.normpath(root / data.get("dir", name))))
     for task, table in tasks.items():  # the name first (a registered id takes no sizes)
@@ -299,13 +301,13 @@ def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
         manifest_config = run_config(config, spec, hyper)
     except EscError as err:
         raise fail(f"{task}/{arm}", as_keys(str(err))) from None
-    uses_set = needs_set(method) or needs_counts_set(hyper)
+    uses_set = needs_set(method) or bool(hyper_needs(hyper) - set(FLAG_PIECES))
     if uses_set and set_art is None and not set_pending:
-        raise fail(f"{task}/{arm}", f"hp bonus_over = \"{hyper.bonus_over}\" counts over a "
-                   "set's prototypes: give the study a set = \"path/to/set\"")
+        raise fail(f"{task}/{arm}", as_keys(missing_set(get_method(method), hyper)) +
+                   " (in a study: set = \"path/to/set\")")
     set_path = set_art.path if set_art is not None and uses_set else None
     try:
-        ids = {} if set_pending else input_ids(method, set_art, hyper, config.fb)
+        ids = {} if set_pending else input_ids(method, set_art, hyper, config.fb, config.idm)
     except EscError as err:
         raise fail(f"{task}/{arm}", as_keys(str(err))) from None
     run_id = "" if set_pending else artifact_id("run", manifest_config, ids)
@@ -334,21 +336,21 @@ def _hp_text(value):
     return str(value).lower() if isinstance(value, bool) else str(value)
 
 
-def input_ids(method: str, set_art: Artifact | None, hyper=None,
-              fb: str | None = None) -> dict[str, str]:
+def input_ids(method: str, set_art: Artifact | None, hyper=None, fb: str | None = None,
+              idm: str | None = None) -> dict[str, str]:
     """The input ids a run of ``method`` (with ``hyper``) records (as
     :func:`esc_cli.downstream.pretrained.open_pretrained` opens them), read from the set's
     lineage: the vae and dataset need not be here. A count bonus over prototypes (or as many
     random groups) adds the set and its sf, whatever the method; dqn-fb's ``fb`` is its own."""
-    counts = hyper is not None and needs_counts_set(hyper)
-    needs = set(get_method(method).needs) | ({"set", "sf"} if counts else set())
+    needs = set(get_method(method).needs) | hyper_needs(hyper)
     ids = {}
-    if "fb" in needs:
-        if fb is None:
-            raise EscError(f"--method {method} needs --fb: the path of an fb artifact (esc "
-                           "train-fb)")
-        ids["fb"] = open_artifact(Path(fb), kind="fb").id
-        needs.discard("fb")
+    for piece, path in (("fb", fb), ("idm", idm)):
+        if piece in needs:
+            if path is None:
+                raise EscError(f"{method} needs --{piece}: the path of an {piece} artifact "
+                               f"(esc train-{piece})")
+            ids[piece] = open_artifact(Path(path), kind=piece).id
+    needs -= set(FLAG_PIECES)
     if not needs:
         return ids
     sf = set_art.input_artifact("sf")
