@@ -103,13 +103,16 @@ def test_dqn_fb_resumes_exactly(tiny_fb, tmp_path, finetune_interrupt):
 
 def test_the_control_differs_only_in_the_pre_training(tiny_fb, tmp_path):
     """The control's F and B are the trained run's initial weights: the two fb configs
-    differ in steps alone, and two dqn-fb runs on them in their fb input alone."""
+    differ in steps alone, and two dqn-fb runs on them in their fb input alone (and in
+    what their configs record of it, fb_steps)."""
     trained, control = tiny_fb
     assert {k for k in trained.config if trained.config[k] != control.config[k]} == {"steps"}
     assert control.config["steps"] == 0 and trained.inputs == control.inputs
     a = ft.prepare_run(small(trained, 1), None, tmp_path / "a", False, {})[3]
     b = ft.prepare_run(small(control, 1), None, tmp_path / "b", False, {})[3]
-    assert a.config == b.config and a.inputs.keys() == b.inputs.keys() == {"fb"}
+    assert {k for k in a.config if a.config[k] != b.config[k]} == {"fb_steps"}
+    assert (a.config["fb_steps"], b.config["fb_steps"]) == (60, 0)
+    assert a.inputs.keys() == b.inputs.keys() == {"fb"}
     assert a.id != b.id
 
 
@@ -135,13 +138,19 @@ def test_bad_input_is_one_line_and_writes_nothing(tiny_fb, tiny_set, tmp_path):
 
 
 def test_a_study_arm_reads_its_fb_relative_to_the_file(tiny_fb, tmp_path):
+    """The arm and its control in one study: the same method and hyperparameters, told
+    apart by what their runs record of their fb input (fb_steps)."""
+    from esc_cli.analysis.runlabels import run_label
     from esc_cli.runners.studyfile import load_study
 
-    fb = tiny_fb[0].path
-    file = tmp_path / "s.toml"
+    (tmp_path / "fb").symlink_to(tiny_fb[0].path)
+    file = tmp_path / "studies" / "s.toml"
+    file.parent.mkdir()
     file.write_text(f'name = "s"\nseeds = 1\nsteps = 200\n[tasks.goal]\n'
-                    f'[arms.fb]\nmethod = "dqn-fb"\nfb = "{fb}"\n')
-    study = load_study(file)
-    first = study.cells[0]
-    assert first.config.fb == str(fb) and first.id == ft.prepare_run(
-        first.config, None, tmp_path / "x", False, {})[3].id
+                    f'[arms.fb]\nmethod = "dqn-fb"\nfb = "../fb"\n'
+                    f'[arms.control]\nmethod = "dqn-fb"\nfb = "{tiny_fb[1].path}"\n')
+    arm, control = load_study(file).cells
+    assert arm.config.fb == str(tmp_path / "fb") and arm.id == ft.prepare_run(
+        arm.config, None, tmp_path / "x", False, {})[3].id
+    assert [run_label(c.run_config) for c in (arm, control)] == [
+        "dqn-fb[n_step=3,double=true,fb_steps=60]", "dqn-fb[n_step=3,double=true,fb_steps=0]"]

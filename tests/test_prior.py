@@ -113,6 +113,11 @@ def test_the_control_differs_in_prior_ratio_alone(tiny_set, tmp_path):
     a, b = arm.config["hyper"], control.config["hyper"]
     assert {k for k in a.keys() | b.keys() if a.get(k) != b.get(k)} == {"prior_ratio"}
     assert b["layer_norm"] is True and "dataset" in arm.inputs and not control.inputs
+    from esc_cli.analysis.runlabels import run_label, shown
+
+    labels = [run_label(r.config) for r in (arm, control)]
+    assert labels[0] != labels[1] and "prior_ratio=0.5" in labels[0]
+    assert shown(labels[0]) == labels[0]  # a method from the field, not marked "ours"
 
 
 def test_er_keeps_its_uniform_union_by_default(tiny_set):

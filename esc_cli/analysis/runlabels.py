@@ -9,6 +9,7 @@ from __future__ import annotations
 from esc_cli.analysis import stats
 from esc_cli.base.artifacts import Artifact
 from esc_cli.methods.dqn_embodied import EmbodiedHyper
+from esc_cli.methods.dqn_fb import FBHyper
 from esc_cli.methods.registry import METHODS, RANDOM, VARIANT_FIELDS
 
 METHOD_ORDER = list(METHODS)  # table order: the registry's
@@ -27,6 +28,12 @@ PROTOCOL_OPTIONS = {name: getattr(EmbodiedHyper(), name) for name in (
     "target_network_frequency", "exploration_fraction")}
 # The variants of ours, labelled like the ablations and marked "ours" in reports.
 VARIANTS = {name: getattr(EmbodiedHyper(), name) for name in VARIANT_FIELDS}
+# The options of the field's reuse methods (prior data as RLPD and ExPLORe mix it, E3B's
+# ridge, what dqn-fb adapts): labelled like the protocol's, not marked "ours".
+FIELD_OPTIONS = {**{name: getattr(EmbodiedHyper(), name) for name in (
+    "prior_ratio", "prior_reward", "layer_norm", "e3b_lambda")}, "fb_adapt": FBHyper().fb_adapt}
+# What a run's config records of its inputs (Method.input_record): always labelled.
+INPUT_RECORDS = ("fb_steps",)
 OURS = (*ABLATIONS, *VARIANTS)
 # Run config keys that define the task: runs must agree on every one of them that is present
 # (the task's name, or its resolved spec as a dict, and the task's size options).
@@ -53,9 +60,10 @@ def label_options(config: dict) -> list[str]:
     """``name=value`` for each ablation and protocol option the run sets away from its
     default, in a fixed order."""
     hyper = config.get("hyper") or {}
-    options = ABLATIONS | VARIANTS | PROTOCOL_OPTIONS
+    options = ABLATIONS | VARIANTS | PROTOCOL_OPTIONS | FIELD_OPTIONS
     return [f"{k}={_text(hyper[k])}" for k, default in options.items()
-            if k in hyper and _value(hyper[k]) != default]
+            if k in hyper and _value(hyper[k]) != default] + [
+        f"{k}={_text(config[k])}" for k in INPUT_RECORDS if k in config]
 
 
 def _value(value):

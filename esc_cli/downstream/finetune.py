@@ -186,7 +186,8 @@ def prepare_run(config: FinetuneConfig, set_path: Path | None, out: Path | None,
     pretrained = open_pretrained(config.method, set_path, hyper, config.fb, config.idm)
     if config.protocol is not None:
         runtime = {**runtime, "protocol": config.protocol}
-    writer = ArtifactWriter("run", run_config(config, spec, hyper), inputs=pretrained.inputs,
+    writer = ArtifactWriter("run", run_config(config, spec, hyper, pretrained.inputs),
+                            inputs=pretrained.inputs,
                             out=out, force=force, runtime=runtime)
     return spec, hyper, pretrained, writer
 

@@ -92,8 +92,10 @@ def curves_file(eps: float, primary: float) -> str:
     return "curves.csv" if eps == primary else f"curves-eps{eps:g}.csv"
 
 
-def run_config(config: FinetuneConfig, spec: TaskSpec, hyper) -> dict:
-    """The manifest config: every option, defaults resolved (hashed into the run's id).
+def run_config(config: FinetuneConfig, spec: TaskSpec, hyper, inputs: dict | None = None
+               ) -> dict:
+    """The manifest config: every option, defaults resolved (hashed into the run's id), and
+    what the method records of its ``inputs`` (:meth:`Method.input_record`).
 
     A method that does not learn (``random``) records no evaluation epsilon: the uniform
     policy is the same at any."""
@@ -116,6 +118,7 @@ def run_config(config: FinetuneConfig, spec: TaskSpec, hyper) -> dict:
         "hyper": hyper_config(hyper),
         # absent means 0 (greedy), so the runs made before the option keep their ids
         **eval_epsilon_config(config.eval_epsilons),
+        **method.input_record(inputs or {}),
     }
 
 

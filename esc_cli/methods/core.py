@@ -63,6 +63,12 @@ class Method:
         any bonus (dqn-fb infers its task vector from them); most methods ignore them."""
 
     @classmethod
+    def input_record(cls, inputs: dict) -> dict:
+        """What the run's config records of its inputs (artifacts by piece) beyond their ids,
+        so tables tell runs apart by it (dqn-fb: its F and B's training steps)."""
+        return {}
+
+    @classmethod
     def replay_returns(cls, hyper) -> bool:
         """Whether the replay keeps each row's return-to-go (closed at each episode's end)."""
         return False

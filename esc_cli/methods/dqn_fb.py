@@ -71,6 +71,11 @@ class DQNFB(DQN):
     summary = ("Q = F(x, a, z)^T z of pre-trained forward-backward maps, z inferred from the "
                "rewards seen, plus a DQN head on [x, z_text]")
 
+    @classmethod
+    def input_record(cls, inputs: dict) -> dict:
+        """fb_steps: 0 for the control (esc train-fb --steps 0), so it is labelled apart."""
+        return {"fb_steps": int(inputs["fb"].config["steps"])} if "fb" in inputs else {}
+
     def __init__(self, hyper: FBHyper, setup: Setup):
         super().__init__(hyper, setup)
         self.fb = setup.pretrained.fb.requires_grad_(False)

@@ -298,7 +298,7 @@ def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
         spec = resolve_task(config.task, config.room_size, config.boxes,
                             config.max_episode_steps)
         hyper = make_hyper(method, config.hyper)
-        manifest_config = run_config(config, spec, hyper)
+        manifest_config = run_config(config, spec, hyper, flag_inputs(method, hyper, config))
     except EscError as err:
         raise fail(f"{task}/{arm}", as_keys(str(err))) from None
     uses_set = needs_set(method) or bool(hyper_needs(hyper) - set(FLAG_PIECES))
@@ -334,6 +334,13 @@ def _hp_text(value):
     if isinstance(value, list):
         return ",".join(str(v) for v in value)
     return str(value).lower() if isinstance(value, bool) else str(value)
+
+
+def flag_inputs(method: str, hyper, config: FinetuneConfig) -> dict[str, Artifact]:
+    """The inputs given by their own flags (--fb, --idm) that the run needs, opened."""
+    needs = (set(get_method(method).needs) | hyper_needs(hyper)) & set(FLAG_PIECES)
+    return {piece: open_artifact(Path(getattr(config, piece)), kind=piece)
+            for piece in needs if getattr(config, piece) is not None}
 
 
 def input_ids(method: str, set_art: Artifact | None, hyper=None, fb: str | None = None,
