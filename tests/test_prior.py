@@ -153,3 +153,13 @@ def test_prior_rows_need_no_more_than_the_dataset_rows_drawn(tiny_set):
     before = len(r.views)
     r.agent.prior.transitions([np.random.default_rng(0)], 1)
     assert 0 < len(r.views) - before <= 2 * r.agent.prior.k
+
+
+@pytest.mark.parametrize("method", ["dqn-embodied", "dqn-vae", "dqn-no-text", "er"])
+def test_every_dqn_family_method_mixes_prior_rows(tiny_set, method):
+    """Prior rows go through the run's view table, so each method's per-view features
+    (Pi for dqn-embodied, phi for dqn-vae) are there for them; no text for dqn-no-text."""
+    hyper = {"prior_ratio": 0.5, **({"v_hidden": (16,)} if method == "dqn-embodied" else {})}
+    r = runner(small(2, steps=200, method=method, **hyper), tiny_set.path)
+    rows, _ = ft.train(r)
+    assert len(rows) == 2 * 1 and "q_loss" in r.losses and r.agent.prior.k == 4
