@@ -68,12 +68,13 @@ from pathlib import Path
 
 from esc_cli.analysis.runlabels import run_label
 from esc_cli.base.artifacts import Artifact, EscError, artifact_id, open_artifact
-from esc_cli.downstream.pretrained import missing_set
 from esc_cli.downstream.protocol import DEFAULT_PROTOCOL, expand
 from esc_cli.downstream.runconfig import FinetuneConfig, run_config
 from esc_cli.envs import resolve_task
 from esc_cli.methods.core import FLAG_PIECES, hyper_needs
 from esc_cli.methods.registry import METHODS, get_method, make_hyper, needs_set
+from esc_cli.rl.e3b import is_e3b
+from esc_cli.rl.prior import needs_prior
 from esc_cli.runners.studykeys import (
     REPORTS_TEMPLATE,
     RUN_OPTIONS,
@@ -303,8 +304,12 @@ def _cell(data: dict, task: str, task_table: dict, arm: str, arm_table: dict,
         raise fail(f"{task}/{arm}", as_keys(str(err))) from None
     uses_set = needs_set(method) or bool(hyper_needs(hyper) - set(FLAG_PIECES))
     if uses_set and set_art is None and not set_pending:
-        raise fail(f"{task}/{arm}", as_keys(missing_set(get_method(method), hyper)) +
-                   " (in a study: set = \"path/to/set\")")
+        what = (f"hp prior_ratio = {hyper.prior_ratio:g} draws from a set's dataset"
+                if needs_prior(hyper) else
+                f"hp bonus_over = \"{hyper.bonus_over}\" embeds views with a set's VAE"
+                if is_e3b(hyper) else
+                f"hp bonus_over = \"{hyper.bonus_over}\" counts over a set's prototypes")
+        raise fail(f"{task}/{arm}", f"{what}: give the study a set = \"path/to/set\"")
     set_path = set_art.path if set_art is not None and uses_set else None
     try:
         ids = {} if set_pending else input_ids(method, set_art, hyper, config.fb, config.idm)
