@@ -65,7 +65,7 @@ class DQNFB(DQN):
     Hyper = FBHyper
     needs = ("fb",)
     in_paper = False  # a method from the field, not one of the paper's five
-    rate = 600
+    rate = 410  # 0.43 x dqn's (benchmarks/reuse_methods.py): F's forward per seed and batch
     cite = ("Touati & Ollivier, NeurIPS 2021; Touati, Rapin & Ollivier, ICLR 2023; VC-FB: "
             "Jeen, Bewley & Cullen, NeurIPS 2024")
     summary = ("Q = F(x, a, z)^T z of pre-trained forward-backward maps, z inferred from the "
