@@ -30,10 +30,9 @@ from esc_cli.clicommon import (
     user_errors,
     writes_artifact,
 )
-from esc_cli.clifb import train_fb
-from esc_cli.cliidm import train_idm
 from esc_cli.climinari import export_app, import_app
 from esc_cli.clistudy import study_app
+from esc_cli.clitrain import train_fb, train_idm
 from esc_cli.downstream.protocol import DEFAULT_PROTOCOL, expand, parse_epsilons
 from esc_cli.downstream.runconfig import FinetuneConfig
 from esc_cli.pretrain.embodied_set import BuildSetConfig

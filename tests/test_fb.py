@@ -14,6 +14,7 @@ import torch
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
+from esc_cli.base.artifacts import open_artifact
 from esc_cli.base.device import torch_threads
 from esc_cli.cli import app
 from esc_cli.pretrain import fb as fb_stage
@@ -119,7 +120,7 @@ def test_train_fb_writes_an_fb_artifact_that_verifies(tiny_dataset, tiny_fb, tmp
     vc = train_fb(tiny_dataset.path, tmp_path / "vc", "--steps", "20", "--conservative", "vc",
                   "--alpha", "0.5", "--samples", "600", "--json")
     assert vc.exit_code == 0, vc.output
-    art = fb_stage.open_artifact(tmp_path / "vc", kind="fb")
+    art = open_artifact(tmp_path / "vc", kind="fb")
     assert art.config["conservative"] == "vc" and art.metrics["training_samples"] == 600
     assert art.metrics["train_conservative_last"] > 0  # the logsumexp gap is never negative
 

@@ -17,15 +17,12 @@ from pathlib import Path
 
 import torch
 
-from esc_cli.base.artifacts import Artifact, EscError, open_artifact
+from esc_cli.base.artifacts import Artifact, EscError
 from esc_cli.base.configfields import recorded
-from esc_cli.base.data import RandomBatches, open_dataset
-from esc_cli.base.device import resolve_device, torch_threads
 from esc_cli.base.options import option
-from esc_cli.base.stage import Stage, check_runtime, recent_means, restore_steps, train_steps
-from esc_cli.base.writer import ArtifactWriter
+from esc_cli.base.stage import recent_means
+from esc_cli.pretrain.datastage import train_on_dataset
 from esc_cli.pretrain.domains import N_ACTIONS
-from esc_cli.pretrain.embodied_set import fit_ranges
 from esc_cli.pretrain.fbnets import FB, fb_losses, sample_z
 from esc_cli.pretrain.networks import ONE_HOT_DIM, one_hot_view, polyak
 from esc_cli.pretrain.vae import load_trained
@@ -115,6 +112,9 @@ class Learner:
         return {"fb": losses.fb.item(), "ortho": losses.ortho.item(),
                 "conservative": losses.conservative.item()}
 
+    def weights(self) -> dict:
+        return self.fb.state_dict()
+
     def state(self) -> dict:
         return {"fb": self.fb.state_dict(), "target": self.target.state_dict(),
                 "optimizer": self.optimizer.state_dict(), "z_rng": self.z_gen.get_state()}
@@ -131,46 +131,10 @@ def train_fb(config: FBConfig, dataset: Path | str, out: Path | None = None,
              force: bool = False, quiet: bool = False, threads: int = 0,
              tensorboard: bool = True) -> tuple[Artifact, bool]:
     """Run the stage; returns the artifact and whether it already existed (skipped)."""
-    config.validate()
-    check_runtime(checkpoint_every, threads)
-    with torch_threads(threads):
-        return _train_fb(config, dataset, out, device, checkpoint_every, resume, force, quiet,
-                         tensorboard)
-
-
-def _train_fb(config: FBConfig, dataset: Path | str, out: Path | None, device: str,
-              checkpoint_every: int, resume: bool, force: bool, quiet: bool,
-              tensorboard: bool) -> tuple[Artifact, bool]:
-    dev = resolve_device(device)
-    ds = open_artifact(dataset, kind="dataset")
-    group = open_dataset(ds)
-    n_domains, per_domain = int(ds.config["domains"]), int(ds.config["samples_per_domain"])
-    if config.samples > n_domains * per_domain:
-        raise EscError(f"--samples {config.samples}: the dataset holds only "
-                       f"{n_domains * per_domain}; choose at most that (0 = all)")
-    ranges = fit_ranges(n_domains, per_domain, config.samples or n_domains * per_domain)
-    writer = ArtifactWriter("fb", {**recorded(config), "n_actions": N_ACTIONS},
-                            inputs={"dataset": ds}, out=out, force=force,
-                            runtime={"device": str(dev), "checkpoint_every": checkpoint_every,
-                                     "tensorboard": tensorboard})
-    if (existing := writer.existing()) is not None:
-        return existing, True
-    loader = RandomBatches(group, ranges, config.batch_size, FIELDS, seed=config.seed)
-    stage = Stage(writer, "train-fb", config.steps, quiet=quiet, tensorboard=tensorboard)
-    saved = stage.begin(resume, map_location=dev)
-    learner = Learner(config, dev)
-    if saved is not None:
-        learner.load(saved)
-    step = restore_steps(saved, loader, dev)
-    with stage.running(step):
-        history, loop = train_steps(stage, loader, step, dev, learner.step,
-                                    checkpoint_every=checkpoint_every, state=learner.state,
-                                    status=_status, scalars=_scalars)
-    writer.metrics = {**{f"train_{k}_last": round(v, 5)
-                         for k, v in recent_means(history[-100:]).items()},
-                      "training_samples": sum(b - a for a, b in ranges), **loop}
-    stage.save_weights(learner.fb.state_dict())
-    return stage.commit(), False
+    return train_on_dataset("fb", config, dataset, Learner, FIELDS, _status, _scalars,
+                            out=out, device=device, checkpoint_every=checkpoint_every,
+                            resume=resume, force=force, quiet=quiet, threads=threads,
+                            tensorboard=tensorboard)
 
 
 def _status(recent: list[dict]) -> str:

@@ -19,15 +19,12 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from esc_cli.base.artifacts import Artifact, EscError, open_artifact
+from esc_cli.base.artifacts import Artifact, EscError
 from esc_cli.base.configfields import recorded
-from esc_cli.base.data import RandomBatches, open_dataset
-from esc_cli.base.device import resolve_device, torch_threads
 from esc_cli.base.options import option
-from esc_cli.base.stage import Stage, check_runtime, recent_means, restore_steps, train_steps
-from esc_cli.base.writer import ArtifactWriter
+from esc_cli.base.stage import recent_means
+from esc_cli.pretrain.datastage import train_on_dataset
 from esc_cli.pretrain.domains import N_ACTIONS
-from esc_cli.pretrain.embodied_set import fit_ranges
 from esc_cli.pretrain.networks import ONE_HOT_DIM, mlp, one_hot_view
 from esc_cli.pretrain.vae import load_trained
 
@@ -101,6 +98,9 @@ class Learner:
         accuracy = (logits.argmax(-1) == batch["action"].long()).float().mean()
         return {"ce": loss.item(), "accuracy": accuracy.item()}
 
+    def weights(self) -> dict:
+        return self.model.state_dict()
+
     def state(self) -> dict:
         return {"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict()}
 
@@ -114,45 +114,10 @@ def train_idm(config: IDMConfig, dataset: Path | str, out: Path | None = None,
               force: bool = False, quiet: bool = False, threads: int = 0,
               tensorboard: bool = True) -> tuple[Artifact, bool]:
     """Run the stage; returns the artifact and whether it already existed (skipped)."""
-    config.validate()
-    check_runtime(checkpoint_every, threads)
-    with torch_threads(threads):
-        dev = resolve_device(device)
-        ds = open_artifact(dataset, kind="dataset")
-        n_domains, per_domain = int(ds.config["domains"]), int(ds.config["samples_per_domain"])
-        if config.samples > n_domains * per_domain:
-            raise EscError(f"--samples {config.samples}: the dataset holds only "
-                           f"{n_domains * per_domain}; choose at most that (0 = all)")
-        ranges = fit_ranges(n_domains, per_domain, config.samples or n_domains * per_domain)
-        writer = ArtifactWriter("idm", {**recorded(config), "n_actions": N_ACTIONS},
-                                inputs={"dataset": ds}, out=out, force=force,
-                                runtime={"device": str(dev), "checkpoint_every":
-                                         checkpoint_every, "tensorboard": tensorboard})
-        if (existing := writer.existing()) is not None:
-            return existing, True
-        return _run(config, writer, open_dataset(ds), ranges, dev, checkpoint_every, resume,
-                    quiet, tensorboard), False
-
-
-def _run(config: IDMConfig, writer: ArtifactWriter, group, ranges, dev, checkpoint_every: int,
-         resume: bool, quiet: bool, tensorboard: bool) -> Artifact:
-    loader = RandomBatches(group, ranges, config.batch_size, FIELDS, seed=config.seed)
-    stage = Stage(writer, "train-idm", config.steps, quiet=quiet, tensorboard=tensorboard)
-    saved = stage.begin(resume, map_location=dev)
-    learner = Learner(config, dev)
-    if saved is not None:
-        learner.load(saved)
-    step = restore_steps(saved, loader, dev)
-    with stage.running(step):
-        history, loop = train_steps(stage, loader, step, dev, learner.step,
-                                    checkpoint_every=checkpoint_every, state=learner.state,
-                                    status=_status, scalars=_scalars)
-    writer.metrics = {**{f"train_{k}_last": round(v, 5)
-                         for k, v in recent_means(history[-100:]).items()},
-                      "chance": round(1 / N_ACTIONS, 5),
-                      "training_samples": sum(b - a for a, b in ranges), **loop}
-    stage.save_weights(learner.model.state_dict())
-    return stage.commit()
+    return train_on_dataset("idm", config, dataset, Learner, FIELDS, _status, _scalars,
+                            {"chance": round(1 / N_ACTIONS, 5)}, out=out, device=device,
+                            checkpoint_every=checkpoint_every, resume=resume, force=force,
+                            quiet=quiet, threads=threads, tensorboard=tensorboard)
 
 
 def _status(recent: list[dict]) -> str:
