@@ -158,6 +158,13 @@ def test_paper_verdict_report_reproduces_the_committed_numbers(tmp_path):
     assert len(study["tasks"]["put-near"]["missing"]) == 7
     assert (out / "study.png").stat().st_size > 0 and "## pickup-grey-box" in (
         out / "study.md").read_text()
+    # each arm's AUC over dqn's: the ratio of the two arms' AUCs, inside its interval
+    arms = study["tasks"]["goal"]["arms"]
+    ratio = arms["dqn-embodied"]["auc_vs_dqn_ratio"]
+    assert ratio["value"] == pytest.approx(arms["dqn-embodied"]["auc"] / arms["dqn"]["auc"])
+    assert ratio["ci_low"] < ratio["value"] < ratio["ci_high"]
+    assert "auc_vs_dqn_ratio" not in arms["dqn"]
+    assert (out / "study-auc.png").stat().st_size > 0
     # reported again with another rule, the study's earlier reports are replaced, not refused
     esc("study", "report", "studies/paper-verdict.toml", "--out", out, "--min-seeds", "20",
         cwd=ROOT)

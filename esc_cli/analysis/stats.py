@@ -145,3 +145,20 @@ def p_reach(arm: np.ndarray, base: np.ndarray, steps: np.ndarray, samples: int,
     curves = arm[:, early][pick_arm].mean(axis=1)  # (samples, E_early)
     target = base[:, -1][pick_base].mean(axis=1)  # (samples,)
     return float((curves >= target[:, None] - TIE).any(axis=1).mean())
+
+
+def ratio_of_means(arm: np.ndarray, base: np.ndarray, samples: int, rng: np.random.Generator
+                   ) -> dict:
+    """mean(arm) / mean(base) over seeds (an arm's AUC relative to the baseline's), with the
+    95 % percentile interval over bootstrap resamples of both methods' seeds (each drawn
+    with replacement, independently); a resample whose base mean is 0 is left out."""
+    arm, base = np.asarray(arm, np.float64), np.asarray(base, np.float64)
+    if base.mean() == 0:
+        return {"value": None, "ci_low": None, "ci_high": None}
+    value = float(arm.mean() / base.mean())
+    num = arm[rng.integers(0, len(arm), (samples, len(arm)))].mean(axis=1)
+    den = base[rng.integers(0, len(base), (samples, len(base)))].mean(axis=1)
+    ratios = num[den > 0] / den[den > 0]
+    tail = 100 * (1 - CONFIDENCE) / 2
+    low, high = np.percentile(ratios, [tail, 100 - tail])
+    return {"value": value, "ci_low": float(low), "ci_high": float(high)}

@@ -12,7 +12,10 @@ evaluate` into ``<dir>/<task>/`` (``reports`` in the study file moves it; ``--ou
   each control (``vs_control``, ``ahead_of_controls``, ``goal_met``); the paper's four
   claims; the arms not run yet;
 - ``study.md``: the same as tables;
-- ``study.png``: a row per task, a line per arm (mean success, bootstrap band).
+- ``study.png``: a row per task, a line per arm (mean success, bootstrap band);
+- ``study-auc.png``: a panel per task, each arm's AUC relative to dqn's
+  (``auc_vs_dqn_ratio``: mean over seeds of the arm's AUC over dqn's, with its bootstrap
+  interval), each arm's controls beside it.
 """
 
 from __future__ import annotations
@@ -32,8 +35,8 @@ from esc_cli.analysis.report import (
     method_rng,
     read_summary,
 )
-from esc_cli.analysis.reportplots import colour_of
-from esc_cli.analysis.runlabels import CONFIDENCE, method_sort_key, shown
+from esc_cli.analysis.runlabels import CONFIDENCE, shown
+from esc_cli.analysis.studyplots import plot_auc_ratio, plot_study
 from esc_cli.analysis.verdicts import compare, pays_off
 from esc_cli.base.artifacts import EscError, open_artifact
 from esc_cli.methods.registry import BASELINE, RANDOM
@@ -87,6 +90,7 @@ def report(study: Study, out: Path | None = None, config: EvalConfig | None = No
     (target / "study.json").write_text(json.dumps(result, indent=2) + "\n")
     (target / "study.md").write_text(study_markdown(result))
     plot_study(target / "study.png", study.name, curves)
+    plot_auc_ratio(target / "study-auc.png", study.name, result, study.controls)
     return result
 
 
@@ -103,6 +107,9 @@ def _arm(cell, label: str, summary: dict, methods: dict, config: EvalConfig) -> 
         # the share of seed resamples in which it does by half of dqn's steps (eval's)
         arm["steps_to_dqn_final"], arm["p_reach"] = s["steps_to_dqn_final"], s["p_reach"]
         arm["pays_off"] = pays_off(arm["auc_vs_dqn"], arm["vs_dqn"], arm["p_reach"])
+        arm["auc_vs_dqn_ratio"] = stats.ratio_of_means(
+            methods[label].success.mean(axis=1), methods[BASELINE].success.mean(axis=1),
+            config.bootstrap_samples, method_rng(config.seed, f"{label}>{BASELINE}:auc-ratio"))
     if "vs_random" in s:
         arm["vs_random"] = s["vs_random"]
         arm["vs_random_prob_improvement"] = s["vs_random_prob_improvement"]
@@ -190,7 +197,9 @@ def study_markdown(result: dict) -> str:
     lines = [f"# study {result['study']}", "",
              f"From `{result['file']}`. Final success is the mean over seeds at the last "
              f"evaluation, IQM its interquartile mean, AUC the mean success over all "
-             f"evaluations; intervals are {pct}% bootstrap intervals over seeds. *vs dqn* is "
+             f"evaluations; intervals are {pct}% bootstrap intervals over seeds. *AUC / dqn's* "
+             "is the arm's mean AUC over dqn's, with the percentile interval over resamples "
+             "of both arms' seeds. *vs dqn* is "
              "eval's verdict rule on P(arm > dqn) and the final-success intervals (each task's "
              "report says it in full), *AUC vs dqn* the same rule on each seed's AUC; *vs "
              "random* the same against the uniform policy. *Reaches dqn's final* is the first "
@@ -205,9 +214,9 @@ def study_markdown(result: dict) -> str:
             continue
         lines += [f"Report: `{entry['report']}`.", "",
                   f"| arm | label | seeds | final success | {pct}% CI | IQM | {pct}% CI | AUC "
-                  f"| {pct}% CI | vs dqn | AUC vs dqn | reaches dqn's final | P(reach) | pays off "
-                  "| vs random |",
-                  "|---|---|---:|---:|---|---:|---|---:|---|---|---|---:|---:|---|---|"]
+                  f"| {pct}% CI | vs dqn | AUC vs dqn | AUC / dqn's | reaches dqn's final "
+                  "| P(reach) | pays off | vs random |",
+                  "|---|---|---:|---:|---|---:|---|---:|---|---|---|---|---:|---:|---|---|"]
         for arm, a in entry["arms"].items():
             lines.append(
                 f"| {arm} | {shown(a['label'])} | {a['seeds']} | {a['final_success']:.3f} "
@@ -215,6 +224,7 @@ def study_markdown(result: dict) -> str:
                 f"| {_interval(a['iqm_ci_low'], a['iqm_ci_high'])} | {a['auc']:.3f} "
                 f"| {_interval(a['auc_ci_low'], a['auc_ci_high'])} "
                 f"| {a.get('vs_dqn', '-')} | {a.get('auc_vs_dqn', '-')} "
+                f"| {_ratio(a.get('auc_vs_dqn_ratio'))} "
                 f"| {_steps(a.get('steps_to_dqn_final', '-'))} | {_prob(a.get('p_reach'))} "
                 f"| {_yes_no(a.get('pays_off'))} | {a.get('vs_random', '-')} |")
         lines += _controls_markdown(entry["arms"])
@@ -225,6 +235,12 @@ def study_markdown(result: dict) -> str:
             lines += ["", "The paper's four claims on this task:", "", *claims]
         lines.append("")
     return "\n".join(lines)
+
+
+def _ratio(r: dict | None) -> str:
+    if not r or r["value"] is None:
+        return "-"
+    return f"{r['value']:.2f} [{r['ci_low']:.2f}, {r['ci_high']:.2f}]"
 
 
 def _prob(p) -> str:
@@ -245,37 +261,3 @@ def _controls_markdown(arms: dict) -> list[str]:
             "pays off against dqn and AUC ahead of every control):", "",
             "| arm | control | final vs control | AUC vs control | pays off "
             "| ahead of controls | goal met |", "|---|---|---|---|---|---|---|", *rows]
-
-
-def plot_study(path: Path, name: str, curves: dict[str, dict]) -> None:
-    """A row per task, a line per arm: mean success with its bootstrap band."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import EngFormatter
-
-    tasks = list(curves) or ["(no complete run)"]
-    fig, axes = plt.subplots(len(tasks), 1, figsize=(8, 3.6 * len(tasks)), dpi=110,
-                             squeeze=False, layout="constrained")
-    labels = sorted({c["label"] for arms in curves.values() for c in arms.values()},
-                    key=method_sort_key)
-    colours = colour_of(dict.fromkeys(labels))
-    for ax, task in zip(axes[:, 0], tasks, strict=True):
-        for arm, c in curves.get(task, {}).items():
-            (line,) = ax.plot(c["step"], c["mean"], linewidth=1.6, color=colours[c["label"]],
-                              label=arm if arm == c["label"] else f"{arm} ({shown(c['label'])})")
-            ax.fill_between(c["step"], c["ci_low"], c["ci_high"], color=line.get_color(),
-                            alpha=0.18, linewidth=0)
-        ax.set_title(task)
-        ax.set_ylabel("success rate")
-        ax.set_ylim(-0.02, 1.02)
-        ax.xaxis.set_major_formatter(EngFormatter(sep=""))
-        ax.grid(alpha=0.3)
-        if curves.get(task):
-            ax.legend(fontsize=8, frameon=False, loc="upper left")
-    axes[-1, 0].set_xlabel("environment steps")
-    fig.suptitle(f"study {name}: mean success over seeds, {round(100 * CONFIDENCE)}% "
-                 "bootstrap band")
-    fig.savefig(path, metadata={"Software": None})
-    plt.close(fig)
