@@ -50,6 +50,26 @@ def test_the_bonus_on_a_repeated_unit_feature_falls_as_one_over_lambda_plus_n():
     np.testing.assert_allclose(got, [1 / (0.1 + n) for n in range(6)], rtol=1e-12)
 
 
+def test_e3b_norm_divides_each_bonus_by_the_running_std_of_the_seeds_bonuses():
+    """Raw bonuses 1 / (lambda + n) on a repeated unit feature; normalised, the n-th is divided
+    by the population std of the first n + 1 (the first, of spread 0, stays as it is), and
+    the moments run on across episodes and apart per seed."""
+    hyper = make_hyper("dqn", {"bonus": 2.0, "bonus_over": "e3b-random", "e3b_lambda": 0.1,
+                               "e3b_norm": True})
+    bonus = EllipticalBonus(hyper, [0, 1], lambda: torch.ones(1, 1), 1)
+    raw = np.array([1 / (0.1 + n) for n in range(5)])
+    got = [bonus.rewards(0, [bonus.key(0, None, 0, None, 0)] * 2) for _ in range(5)]
+    want = [2.0 * raw[0]] + [2.0 * raw[n] / raw[:n + 1].std() for n in range(1, 5)]
+    np.testing.assert_allclose([g[0] for g in got], want, rtol=1e-12)
+    np.testing.assert_allclose([g[1] for g in got], want, rtol=1e-12)
+    bonus.episode_ended(0)  # C resets, the moments do not
+    again = bonus.rewards(0, [bonus.key(0, None, 0, None, 0)] * 2)
+    seen = np.append(raw, raw[0])
+    np.testing.assert_allclose(again[0], 2.0 * raw[0] / seen.std(), rtol=1e-12)
+    np.testing.assert_allclose(again[1], 2.0 / (0.1 + 5) / np.append(raw, 1 / 5.1).std(),
+                               rtol=1e-12)
+
+
 def test_the_bonus_resets_each_episode_and_per_seed():
     features = torch.tensor([[1.0, 0.0], [0.0, 2.0]])
     bonus = bonus_of(1.0, 2, features, seeds=(0, 1))
@@ -102,8 +122,10 @@ def test_the_control_differs_in_its_encoder_alone(tiny_set, tmp_path):
     assert a.inputs["vae"].id == b.inputs["vae"].id
 
 
-def test_e3b_resumes_exactly(tiny_set, tmp_path, finetune_interrupt):
+@pytest.mark.parametrize("norm", [False, True])
+def test_e3b_resumes_exactly(tiny_set, tmp_path, finetune_interrupt, norm):
     config = small(2, "e3b-vae", steps=600)
+    config.hyper["e3b_norm"] = norm
     whole, _ = ft.finetune(config, tiny_set.path, out=tmp_path / "whole", quiet=True)
     finetune_interrupt.at(500)
     with pytest.raises(KeyboardInterrupt):
@@ -127,6 +149,7 @@ def invoke(*args) -> object:
     (["--hp", "bonus=0.1", "--hp", "bonus_over=e3b-idm"], "bonus_over=e3b-idm needs --idm"),
     (["--hp", "bonus=0.1", "--hp", "bonus_over=e3b-random", "--hp", "e3b_lambda=0"],
      "e3b_lambda=0.0: must be positive"),
+    (["--hp", "e3b_norm=true"], "e3b_norm=true: normalises E3B's bonus, so it needs"),
 ])
 def test_bad_e3b_input_is_one_line_and_writes_nothing(tmp_path, args, text):
     out = tmp_path / "run"

@@ -31,7 +31,8 @@ VARIANTS = {name: getattr(EmbodiedHyper(), name) for name in VARIANT_FIELDS}
 # The options of the field's reuse methods (prior data as RLPD and ExPLORe mix it, E3B's
 # ridge, what dqn-fb adapts): labelled like the protocol's, not marked "ours".
 FIELD_OPTIONS = {**{name: getattr(EmbodiedHyper(), name) for name in (
-    "prior_ratio", "prior_reward", "layer_norm", "e3b_lambda")}, "fb_adapt": FBHyper().fb_adapt}
+    "prior_ratio", "prior_reward", "layer_norm", "e3b_lambda", "e3b_norm")},
+    "fb_adapt": FBHyper().fb_adapt}
 # What a run's config records of its inputs (Method.input_record): always labelled.
 INPUT_RECORDS = ("fb_steps",)
 OURS = (*ABLATIONS, *VARIANTS)

@@ -26,6 +26,7 @@ from esc_cli.base.configfields import added
 from esc_cli.methods.core import Method, Setup, check_at_least, check_choice
 from esc_cli.pretrain.domains import N_ACTIONS
 from esc_cli.rl.bonus import BONUS_OVER, BONUS_SCOPES
+from esc_cli.rl.e3b import E3B_OVER
 from esc_cli.rl.encodings import OBS_ENCODINGS, encode_views, encoded_size
 from esc_cli.rl.prior import PRIOR_REWARDS, PriorMix, merged, needs_prior, prior_rows
 from esc_cli.rl.qnets import BatchedMLP, TextInput, clip_grad_norm_per_seed, per_seed_loss
@@ -64,6 +65,7 @@ class DQNHyper:
     bonus_over: str = added("prototype")  # what N counts: prototype, random or view
     bonus_scope: str = added("run")  # N over the whole run, or restarted every episode
     e3b_lambda: float = added(0.1)  # bonus_over=e3b-*: E3B's ridge, C_0 = lambda I
+    e3b_norm: bool = added(False)  # bonus_over=e3b-*: b over its running std (E3B's int norm)
     # prior data mixed into each batch as RLPD and ExPLORe mix it (esc_cli.rl.prior)
     prior_ratio: float = added(0.0)  # share of --set's dataset rows per batch (er's 0: union)
     prior_reward: str = added("zero")  # the prior rows' reward: zero, model or model+rnd
@@ -99,6 +101,9 @@ class DQNHyper:
         check_choice("bonus_scope", self.bonus_scope, BONUS_SCOPES)
         if not (math.isfinite(self.e3b_lambda) and self.e3b_lambda > 0):
             raise EscError(f"--hp e3b_lambda={self.e3b_lambda}: must be positive")
+        if self.e3b_norm and not (self.bonus > 0 and self.bonus_over in E3B_OVER):
+            raise EscError("--hp e3b_norm=true: normalises E3B's bonus, so it needs --hp "
+                           "bonus > 0 and bonus_over=e3b-vae, e3b-idm or e3b-random")
         self.check_prior()
 
     def check_prior(self) -> None:

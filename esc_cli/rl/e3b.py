@@ -8,7 +8,11 @@ views seen so far, and a view x_t earns, on top of the task's reward in training
     b_t = kappa_t * phi(x_t)^T C_{t-1}^{-1} phi(x_t)
 
 C^{-1} updated by Sherman-Morrison after each step and reset to I / lambda when the
-episode ends (E3B's bonus is episodic by definition, whatever ``bonus_scope`` says). A view
+episode ends (E3B's bonus is episodic by definition, whatever ``bonus_scope`` says).
+``e3b_norm`` is E3B's ``reward_norm=int``: each raw phi^T C^{-1} phi is divided by the
+running standard deviation of every raw bonus the seed has earned so far in the run (itself
+included; left as it is while that is 0), so kappa weighs a bonus of unit spread whatever
+the scale of phi, the same for a pre-trained encoder and its random control. A view
 seen n times before in the episode, with a one-dimensional phi = 1, earns 1 / (lambda + n).
 E3B learns phi online by inverse dynamics; here phi is frozen and pre-trained on the
 reward-free data, where actions are uniform, so inverse dynamics is unbiased:
@@ -57,6 +61,7 @@ class EllipticalBonus:
     def __init__(self, hyper, seeds: list[int], features: torch.Tensor, dim: int):
         self.hyper, self.features, self.dim = hyper, features, dim
         self.inverse = [self.fresh() for _ in seeds]
+        self.moments = [np.zeros(3) for _ in seeds]  # per seed: count, mean, sum of squares
 
     def fresh(self) -> np.ndarray:
         return np.eye(self.dim) / self.hyper.e3b_lambda
@@ -72,14 +77,26 @@ class EllipticalBonus:
             u = self.inverse[i] @ phi
             b = float(phi @ u)
             self.inverse[i] -= np.outer(u, u) / (1.0 + b)  # C + phi phi^T, inverted
-            out[i] = kappa * b
+            out[i] = kappa * (self.normalized(i, b) if self.hyper.e3b_norm else b)
         return out
+
+    def normalized(self, i: int, b: float) -> float:
+        """b over the running std of seed i's raw bonuses, b included (Welford's update)."""
+        m = self.moments[i]
+        m[0] += 1
+        delta = b - m[1]
+        m[1] += delta / m[0]
+        m[2] += delta * (b - m[1])
+        std = np.sqrt(m[2] / m[0])
+        return b / std if std > 0 else b
 
     def episode_ended(self, i: int) -> None:
         self.inverse[i] = self.fresh()
 
-    def state(self) -> list[np.ndarray]:
-        return [m.copy() for m in self.inverse]
+    def state(self) -> dict:
+        return {"inverse": [m.copy() for m in self.inverse],
+                "moments": [m.copy() for m in self.moments]}
 
-    def load_state(self, state: list[np.ndarray]) -> None:
-        self.inverse = [np.array(m) for m in state]
+    def load_state(self, state: dict) -> None:
+        self.inverse = [np.array(m) for m in state["inverse"]]
+        self.moments = [np.array(m) for m in state["moments"]]
