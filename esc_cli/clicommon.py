@@ -53,9 +53,17 @@ Tensorboard = Annotated[bool, typer.Option(
 # how to go on after an interrupt, by command (the default: the same command again)
 RESUME_HINTS = {
     "finetune": "the same command with --resume goes on from the last evaluation's checkpoint",
-    "train_vae": "the same command with --resume goes on from the last checkpoint",
-    "train_sf": "the same command with --resume goes on from the last checkpoint",
 }
+RESUME_HINT = "the same command with --resume goes on from the last checkpoint"
+AGAIN_HINT = "the same command goes on where it stopped"
+
+
+def resume_hint(fn) -> str:
+    """How to go on after ``fn``'s command was interrupted: with --resume where it takes one
+    (without it, a stage starts over and drops the checkpoint), else the same command."""
+    if fn.__name__ in RESUME_HINTS:
+        return RESUME_HINTS[fn.__name__]
+    return RESUME_HINT if "resume" in inspect.signature(fn).parameters else AGAIN_HINT
 
 
 def user_errors(fn):
@@ -74,7 +82,7 @@ def user_errors(fn):
                           soft_wrap=True)
             raise typer.Exit(2) from None
         except KeyboardInterrupt as err:
-            hint = RESUME_HINTS.get(fn.__name__, "the same command goes on where it stopped")
+            hint = resume_hint(fn)
             console.print(f"[yellow]interrupted ({stopping.signal_name(err)}):[/yellow] every "
                           f"worker was stopped and nothing was written as complete; {hint}",
                           highlight=False, soft_wrap=True)

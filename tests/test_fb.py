@@ -151,6 +151,18 @@ def test_train_fb_resumes_bit_identically(tiny_dataset, tmp_path, monkeypatch):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_an_interrupted_train_fb_says_to_go_on_with_resume(tiny_dataset, tmp_path,
+                                                           monkeypatch):
+    """Run again without --resume, a stage starts over: the interrupt's line says --resume."""
+    def interrupted(self, batch):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(fb_stage.Learner, "step", interrupted)
+    result = train_fb(tiny_dataset.path, tmp_path / "fb")
+    assert result.exit_code == 130, result.output
+    assert "the same command with --resume goes on from the last checkpoint" in result.output
+
+
 def assert_refused(result, text: str, out: Path) -> None:
     assert result.exit_code == 2, result.output
     lines = result.output.strip().splitlines()  # (a progress bar may come first)
