@@ -1,4 +1,4 @@
-"""Shared fixtures: tiny but real artifacts, made once per test session."""
+"""Shared fixtures: tiny but real artifacts, made once per test run."""
 
 from __future__ import annotations
 
@@ -62,7 +62,7 @@ def tiny_fb(tiny_dataset, tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def smoke_pipeline(tmp_path_factory):
-    """``esc pipeline --scale smoke`` run once for the whole session (about 25 s): its output
+    """``esc pipeline --scale smoke`` run once for the whole test run (about 25 s): its output
     directory and the CLI result. Tests read it; a test that changes things copies it."""
     from typer.testing import CliRunner
 

@@ -150,7 +150,9 @@ def test_every_relative_link_and_image_exists():
 # esc was made; the guide, the study files and the code speak of the tool. Matched as words,
 # case-insensitive: `raysession` and `ray_session` are names, not the word.
 BANNED = re.compile(r"\bissue\s*#?\d+|\bsittings?\b|\bsessions?\b|\bDESIGN\.md\b", re.I)
-WORD_TREES = ("README.md", "docs", "studies", "examples", "benchmarks", "esc_cli")
+WORD_TREES = ("README.md", "docs", "studies", "examples", "benchmarks", "esc_cli", "tests")
+WORDS_FILE = Path(__file__).resolve()  # this file spells the words out, to test the match
+PYTEST_SCOPE = re.compile(r"""scope=["']session["']""")  # pytest's name for one whole run
 TEXT_SUFFIXES = {".md", ".py", ".toml", ".sh", ".txt", ".cfg", ".json"}
 
 
@@ -160,12 +162,12 @@ def worded_files() -> list[Path]:
         path = ROOT / tree
         found = [path] if path.is_file() else sorted(path.rglob("*"))
         files += [f for f in found if f.is_file() and f.suffix in TEXT_SUFFIXES
-                  and "__pycache__" not in f.parts]
+                  and "__pycache__" not in f.parts and f.resolve() != WORDS_FILE]
     return files
 
 
 def banned_words(text: str) -> list[str]:
-    return [m.group(0) for m in BANNED.finditer(text)]
+    return [m.group(0) for m in BANNED.finditer(PYTEST_SCOPE.sub("", text))]
 
 
 def test_the_guide_and_the_code_speak_of_the_tool_not_of_its_making():
@@ -183,6 +185,7 @@ def test_the_guide_and_the_code_speak_of_the_tool_not_of_its_making():
     ("this Session's rerun, as DESIGN.md says", ["Session", "DESIGN.md"]),
     ("base/raysession.py's ray_session joins Ray", []),
     ("an issue with the set; sessile", []),
+    ('@pytest.fixture(scope="session")', []),
 ])
 def test_the_banned_words_are_words(line, words):
     assert banned_words(line) == words

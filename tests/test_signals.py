@@ -98,7 +98,7 @@ def test_sigterm_to_collect_ends_its_workers_and_the_same_command_finishes(tmp_p
 @pytest.mark.xdist_group("smoke_pipeline")  # the worker that builds the pipeline once
 def test_sigterm_to_pipeline_ends_its_finetune_workers_and_the_same_command_finishes(
         tmp_path, smoke_pipeline):
-    out = tmp_path / "pipe"  # the session's pipeline without its runs: it goes to finetune
+    out = tmp_path / "pipe"  # the shared smoke pipeline without its runs: it goes to finetune
     shutil.copytree(smoke_pipeline[0], out, ignore=lambda d, names: [
         n for n in names if Path(d) == smoke_pipeline[0] and n in ("runs", "report")])
     command = [*ESC, "pipeline", "--scale", "smoke", "--workers", "2", "--no-tensorboard",

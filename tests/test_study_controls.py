@@ -1,5 +1,5 @@
 """``control`` in a study file: ``esc study report`` judges an arm against the arms that
-remove what it adds (issue 23: "its control must not match it"), on hand-built runs whose
+remove what it adds ("its control must not match it"), on hand-built runs whose
 numbers are known."""
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def test_an_arm_ahead_of_its_controls_meets_the_goal_and_one_matched_does_not(tm
 
 
 def test_the_study_table_marks_an_arm_of_ours():
-    """Issue 23: a variant is labelled as ours in every report, the study's table included."""
+    """A variant is labelled as ours in every report, the study's table included."""
     numbers = {"seeds": 16, "final_success": 0.9, "ci_low": 0.8, "ci_high": 1.0, "iqm": 0.9,
                "iqm_ci_low": 0.8, "iqm_ci_high": 1.0, "auc": 0.7, "auc_ci_low": 0.6,
                "auc_ci_high": 0.8}

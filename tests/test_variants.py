@@ -1,4 +1,4 @@
-"""Variants of ours (issue 23): the annealed mix, shaping from V_proj, the count bonus."""
+"""Variants of ours: the annealed mix, shaping from V_proj, the count bonus."""
 
 from __future__ import annotations
 
