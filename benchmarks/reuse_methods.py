@@ -1,7 +1,8 @@
 """The field's reuse methods against dqn, side by side: env steps/s of one finetune run each.
 
     python benchmarks/reuse_methods.py [--steps 3000] [--seeds 4] [--task put-near] \
-        [--set pretrained/paper/set] [--fb pretrained/paper/fb] [--prior-set SET]
+        [--set pretrained/paper/set] [--fb pretrained/paper/fb] [--prior-set SET] \
+        [--arms dqn-fb e3b-vae ...]
 
 Times, in one process and one torch thread, the training loop (evaluation excluded) of:
 ``dqn`` (the reference), ``dqn-fb`` on ``--fb``, dqn with E3B's bonus over the set's VAE
@@ -55,6 +56,8 @@ def main() -> None:
     parser.add_argument("--fb", default="pretrained/paper/fb")
     parser.add_argument("--prior-set", type=Path, default=None)
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--arms", nargs="+", default=None,
+                        help="time only these arms (dqn, the reference, always runs)")
     args = parser.parse_args()
     arms = [("dqn", "dqn", {}, None, None),
             ("dqn-fb", "dqn-fb", {}, None, args.fb),
@@ -64,6 +67,8 @@ def main() -> None:
         arms += [("rlpd", "dqn", {"prior_ratio": 0.5, "layer_norm": True}, args.prior_set, None),
                  ("explore", "dqn", {"prior_ratio": 0.5, "layer_norm": True,
                                      "prior_reward": "model+rnd"}, args.prior_set, None)]
+    if args.arms:
+        arms = [arm for arm in arms if arm[0] == "dqn" or arm[0] in args.arms]
     with torch_threads(1):
         rates = {name: rate(method, hp, args, s, fb) for name, method, hp, s, fb in arms}
     out = {name: {"env_steps_per_s": round(r, 1), "ratio_to_dqn": round(r / rates["dqn"], 3)}

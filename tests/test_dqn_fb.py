@@ -55,7 +55,8 @@ def test_q_starts_as_f_transpose_z_and_z_follows_the_rewards(tiny_fb):
     inputs = agent.inputs(None, torch.as_tensor(ids)[:, None], torch.zeros(2, 1, dtype=torch.long))
     q = agent.q_values(inputs)  # the head is 0: Q is min_k F_k^T z alone
     z = agent.task_z[1][None]
-    torch.testing.assert_close(q[1], agent.fb.q(inputs.onehot[1], z))
+    seed_view = one_hot_view(views.views[torch.as_tensor(ids[1:])])  # seed 1's row
+    torch.testing.assert_close(q[1], agent.fb.q(seed_view, z))
     assert q[0].abs().sum() == 0
 
 

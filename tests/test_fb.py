@@ -18,7 +18,9 @@ from esc_cli.base.artifacts import open_artifact
 from esc_cli.base.device import torch_threads
 from esc_cli.cli import app
 from esc_cli.pretrain import fb as fb_stage
+from esc_cli.pretrain import fbnets
 from esc_cli.pretrain.fbnets import FB, fb_losses, infer_z, sample_z
+from esc_cli.pretrain.networks import CATEGORIES, one_hot_positions, one_hot_view
 
 S, A, GAMMA = 4, 2, 0.9  # a chain of 4 states; action 0 steps left, 1 right (walls at the ends)
 TOLERANCE = 0.1  # of the largest entry of the true successor measure (10 here)
@@ -201,3 +203,20 @@ def test_a_damaged_or_wrong_dataset_is_refused(tiny_dataset, tiny_set, tmp_path)
     chunk.write_bytes(bytes(data))
     assert_refused(train_fb(flipped, out, "--verify-inputs"), "is damaged", out)
     assert_refused(train_fb(flipped, out, "--steps", "5"), "is damaged", out)  # found on read
+
+
+def test_the_folded_q_is_fb_q_with_z_folded_in(tiny_fb):
+    """FoldedQ (dqn-fb's Q_z: F's first layer as a sum of the one-hot's rows, z folded into
+    the first and last layers) gives FB.q's values on real views."""
+    trained, _ = tiny_fb
+    fb = fb_stage.load_fb(trained)
+    gen = torch.Generator().manual_seed(3)
+    views = torch.stack([torch.randint(0, n, (16, 7, 7), generator=gen) for n in CATEGORIES],
+                        dim=-1)
+    z = fbnets.task_vector(torch.randn(fb.z_dim, generator=gen))
+    with torch.no_grad():
+        want = fb.q(one_hot_view(views), z.expand(16, -1))
+    got = fbnets.FoldedQ(fb, z)(one_hot_positions(views))
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
+    assert torch.equal(one_hot_view(views).nonzero()[:, 1].view(16, -1).sort(dim=1).values,
+                       one_hot_positions(views).sort(dim=1).values)

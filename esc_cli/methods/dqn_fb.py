@@ -35,8 +35,8 @@ import torch
 
 from esc_cli.methods.core import Setup, check_choice
 from esc_cli.methods.dqn import DQN, DQNHyper
-from esc_cli.pretrain.fbnets import task_vector
-from esc_cli.pretrain.networks import one_hot_view
+from esc_cli.pretrain.fbnets import FoldedQ, task_vector
+from esc_cli.pretrain.networks import one_hot_positions, one_hot_view
 from esc_cli.rl.qnets import TextInput
 
 FB_ADAPT = ("residual", "z_only", "none")
@@ -54,10 +54,11 @@ class FBHyper(DQNHyper):
 
 
 class FBInput(NamedTuple):
-    """dqn-fb's input: the head's (DQN's [x, z_text]) and the views' one-hot codes, F's."""
+    """dqn-fb's input: the head's (DQN's [x, z_text]) and where the views' one-hot codes
+    have their ones (F's input, in its sparse form)."""
 
     head: torch.Tensor | TextInput
-    onehot: torch.Tensor  # (N, B, 980)
+    positions: torch.Tensor  # (N, B, 147) long
 
 
 class DQNFB(DQN):
@@ -65,7 +66,7 @@ class DQNFB(DQN):
     Hyper = FBHyper
     needs = ("fb",)
     in_paper = False  # a method from the field, not one of the paper's five
-    rate = 410  # 0.43 x dqn's (benchmarks/reuse_methods.py): F's forward per seed and batch
+    rate = 520  # 0.55 x dqn's (benchmarks/reuse_methods.py): F's forward per seed and batch
     cite = ("Touati & Ollivier, NeurIPS 2021; Touati, Rapin & Ollivier, ICLR 2023; VC-FB: "
             "Jeen, Bewley & Cullen, NeurIPS 2024")
     summary = ("Q = F(x, a, z)^T z of pre-trained forward-backward maps, z inferred from the "
@@ -86,6 +87,7 @@ class DQNFB(DQN):
         n, d = len(setup.seeds), self.fb.z_dim
         self.reward_b = torch.zeros(n, d)  # sum_t r_t B(x'_t), per seed
         self.rewarded = torch.zeros(n, dtype=torch.long)  # rewarded steps summed in
+        self.folded: dict[int, tuple[int, FoldedQ]] = {}  # seed -> (rewarded, its Q_z)
 
     @property
     def task_z(self) -> torch.Tensor:
@@ -103,26 +105,30 @@ class DQNFB(DQN):
     # -- inputs and values ---------------------------------------------------------------
     def inputs(self, obs_views, obs_ids, text_ids) -> FBInput:
         views = obs_views if obs_views is not None else self.views.views[obs_ids]
-        onehot = one_hot_view(views.flatten(0, 1)).view(*views.shape[:2], -1)
-        return FBInput(super().inputs(obs_views, obs_ids, text_ids), onehot)
+        return FBInput(super().inputs(obs_views, obs_ids, text_ids), one_hot_positions(views))
 
-    def fb_values(self, onehot: torch.Tensor) -> torch.Tensor:
+    def seed_q(self, i: int) -> FoldedQ:
+        """Seed i's Q_z, z folded in; made again only when its z has moved (a new reward)."""
+        count = int(self.rewarded[i])
+        if self.folded.get(i, (None,))[0] != count:
+            self.folded[i] = (count, FoldedQ(self.fb, self.task_z[i]))
+        return self.folded[i][1]
+
+    def fb_values(self, positions: torch.Tensor) -> torch.Tensor:
         """min_k F_k(x, ., z)^T z (N, B, 6), seed by seed with its own z (so a seed's numbers
         do not depend on the others); 0 for a seed with no reward yet."""
-        z = self.task_z
-        out = torch.zeros(*onehot.shape[:2], self.q.layers[-1].bias.shape[-1])
-        with torch.no_grad():
-            for i in self.rewarded.nonzero().flatten().tolist():
-                out[i] = self.fb.q(onehot[i], z[i].expand(onehot.shape[1], -1))
+        out = torch.zeros(*positions.shape[:2], self.q.layers[-1].bias.shape[-1])
+        for i in self.rewarded.nonzero().flatten().tolist():
+            out[i] = self.seed_q(i)(positions[i])
         return out
 
     def q_values(self, inputs: FBInput, net=None) -> torch.Tensor:
-        return self.fb_values(inputs.onehot) + (net or self.q)(inputs.head)
+        return self.fb_values(inputs.positions) + (net or self.q)(inputs.head)
 
     def next_values(self, batch: dict):
         """As DQN's, with F^T z at x' computed once for the target and the online head."""
         nxt = batch["next_input"]
-        fb_next = self.fb_values(nxt.onehot)
+        fb_next = self.fb_values(nxt.positions)
         q_next = fb_next + self.q_target(nxt.head)
         best = None
         if self.hyper.double:
@@ -143,6 +149,7 @@ class DQNFB(DQN):
         state = dict(state)
         task = state.pop("fb_task")
         self.reward_b, self.rewarded = task["reward_b"].clone(), task["rewarded"].clone()
+        self.folded = {}
         super().load_state(state)
 
     def weights(self) -> dict[str, torch.Tensor]:

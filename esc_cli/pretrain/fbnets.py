@@ -84,6 +84,34 @@ class FB(nn.Module):
         return torch.minimum(torch.einsum("bad,bd->ba", f1, z), torch.einsum("bad,bd->ba", f2, z))
 
 
+class FoldedQ:
+    """Q_z(x, .) of frozen maps for one fixed z, with z folded in: F's first layer on [x, z]
+    is W_x x + (W_z z + b), and x a one-hot code, so W_x x is a sum of the rows its ones
+    pick (``positions``: :func:`esc_cli.pretrain.networks.one_hot_positions`); each head's
+    last layer contracted with z gives (hidden, A) weights, so F_k(x, ., z)^T z costs A
+    outputs, not A * d. Equal to :meth:`FB.q` up to float rounding (the sums run in
+    another order); each row is computed on its own, whatever the batch."""
+
+    def __init__(self, fb: FB, z: torch.Tensor):
+        body, forward = fb.forward_map.body, fb.forward_map
+        with torch.no_grad():
+            first = body[0].weight  # (hidden, n + d)
+            n = first.shape[1] - fb.z_dim
+            self.rows = first[:, :n].T.contiguous()  # (n, hidden): one row per one-hot slot
+            self.shift = body[0].bias + first[:, n:] @ z  # (hidden,)
+            self.heads = [(head[0], torch.einsum("adh,d->ha", head[2].weight.view(
+                forward.n_actions, fb.z_dim, -1), z).contiguous(),
+                head[2].bias.view(forward.n_actions, fb.z_dim) @ z) for head in forward.heads]
+        self.norm, self.second = body[1], body[3]
+
+    def __call__(self, positions: torch.Tensor) -> torch.Tensor:  # (B, 147) -> (B, A)
+        with torch.no_grad():
+            h = F.embedding_bag(positions, self.rows, mode="sum") + self.shift
+            h = torch.relu(self.second(torch.tanh(self.norm(h))))
+            first, second = (torch.relu(layer(h)) @ w + b for layer, w, b in self.heads)
+            return torch.minimum(first, second)
+
+
 def sphere(n: int, d: int, gen: torch.Generator) -> torch.Tensor:
     """n points drawn uniformly from the sphere of radius sqrt(d) in R^d."""
     return math.sqrt(d) * F.normalize(torch.randn(n, d, generator=gen), dim=-1)

@@ -35,6 +35,14 @@ def one_hot_view(obs: torch.Tensor) -> torch.Tensor:
     return out.scatter_(2, index, 1.0).flatten(1)  # (B, 49*20)
 
 
+def one_hot_positions(obs: torch.Tensor) -> torch.Tensor:
+    """(..., 7, 7, 3) integer view -> (..., 147) long: where :func:`one_hot_view`'s ones lie
+    (cell * 20 + the category's slot), the code's sparse form."""
+    offsets = torch.tensor(CATEGORY_OFFSETS, device=obs.device)
+    cells = torch.arange(CELLS, device=obs.device)[:, None] * ONE_HOT_PER_CELL  # (49, 1)
+    return (obs.long().flatten(-3, -2) + offsets + cells).flatten(-2)
+
+
 def mlp(sizes: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
