@@ -16,6 +16,7 @@ from esc_cli.downstream.pretrained import open_pretrained
 from esc_cli.downstream.runner import Runner
 from esc_cli.envs import resolve_task
 from esc_cli.methods.registry import make_hyper
+from esc_cli.pretrain.fb import FBConfig, train_fb
 from esc_cli.pretrain.fbnets import task_vector
 from esc_cli.pretrain.networks import one_hot_view
 
@@ -145,13 +146,20 @@ def test_a_study_arm_reads_its_fb_relative_to_the_file(tiny_fb, tmp_path):
     from esc_cli.runners.studyfile import load_study
 
     (tmp_path / "fb").symlink_to(tiny_fb[0].path)
+    config = FBConfig(z_dim=8, hidden=32, backward_hidden=32, batch_size=32, steps=20,
+                      conservative="vc", alpha=0.5)
+    vc, _ = train_fb(config, tiny_fb[0].inputs["dataset"]["path"], out=tmp_path / "vc",
+                     quiet=True, threads=1, tensorboard=False)
     file = tmp_path / "studies" / "s.toml"
     file.parent.mkdir()
     file.write_text(f'name = "s"\nseeds = 1\nsteps = 200\n[tasks.goal]\n'
                     f'[arms.fb]\nmethod = "dqn-fb"\nfb = "../fb"\n'
+                    f'[arms.vc]\nmethod = "dqn-fb"\nfb = "../vc"\n'
                     f'[arms.control]\nmethod = "dqn-fb"\nfb = "{tiny_fb[1].path}"\n')
-    arm, control = load_study(file).cells
+    arm, vc_arm, control = load_study(file).cells
     assert arm.config.fb == str(tmp_path / "fb") and arm.id == ft.prepare_run(
         arm.config, None, tmp_path / "x", False, {})[3].id
-    assert [run_label(c.run_config) for c in (arm, control)] == [
-        "dqn-fb[n_step=3,double=true,fb_steps=60]", "dqn-fb[n_step=3,double=true,fb_steps=0]"]
+    assert [run_label(c.run_config) for c in (arm, vc_arm, control)] == [
+        "dqn-fb[n_step=3,double=true,fb_steps=60]",
+        "dqn-fb[n_step=3,double=true,fb_steps=20,fb_conservative=vc]",  # VC-FB's maps
+        "dqn-fb[n_step=3,double=true,fb_steps=0]"]

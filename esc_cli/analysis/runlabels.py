@@ -34,7 +34,7 @@ FIELD_OPTIONS = {**{name: getattr(EmbodiedHyper(), name) for name in (
     "prior_ratio", "prior_reward", "layer_norm", "e3b_lambda", "e3b_norm")},
     "fb_adapt": FBHyper().fb_adapt}
 # What a run's config records of its inputs (Method.input_record): always labelled.
-INPUT_RECORDS = ("fb_steps",)
+INPUT_RECORDS = ("fb_steps", "fb_conservative")
 OURS = (*ABLATIONS, *VARIANTS)
 # Run config keys that define the task: runs must agree on every one of them that is present
 # (the task's name, or its resolved spec as a dict, and the task's size options).

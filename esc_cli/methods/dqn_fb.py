@@ -74,8 +74,14 @@ class DQNFB(DQN):
 
     @classmethod
     def input_record(cls, inputs: dict) -> dict:
-        """fb_steps: 0 for the control (esc train-fb --steps 0), so it is labelled apart."""
-        return {"fb_steps": int(inputs["fb"].config["steps"])} if "fb" in inputs else {}
+        """fb_steps: 0 for the control (esc train-fb --steps 0), so it is labelled apart; and
+        fb_conservative (vc) for VC-FB's maps, left out for plain FB's."""
+        if "fb" not in inputs:
+            return {}
+        config = inputs["fb"].config
+        conservative = config.get("conservative", "none")
+        return {"fb_steps": int(config["steps"]),
+                **({"fb_conservative": conservative} if conservative != "none" else {})}
 
     def __init__(self, hyper: FBHyper, setup: Setup):
         super().__init__(hyper, setup)
