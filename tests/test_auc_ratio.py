@@ -62,3 +62,14 @@ def test_the_figure_has_a_panel_per_task_with_dqn(tmp_path):
 
     height, width, _ = imread(path).shape
     assert width > height > 0  # one panel: goal has no dqn, so it has no ratio to draw
+
+
+def test_a_task_where_dqn_never_succeeds_is_drawn_without_a_ratio(tmp_path):
+    """dqn's AUC 0 (a tiny run that never reached the goal): no band, no ratio, no error."""
+    result = {"tasks": {"put-near": {"arms": {
+        "dqn": {"label": "dqn", "auc": 0.0, "auc_ci_low": 0.0, "auc_ci_high": 0.0},
+        "fb": {"label": "dqn-fb", "auc": 0.2, "auc_ci_low": 0.1, "auc_ci_high": 0.3,
+               "auc_vs_dqn_ratio": {"value": None, "ci_low": None, "ci_high": None}}}}}}
+    path = tmp_path / "study-auc.png"
+    plot_auc_ratio(path, "demo", result, {})
+    assert path.stat().st_size > 0

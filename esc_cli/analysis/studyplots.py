@@ -93,8 +93,8 @@ def plot_auc_ratio(path: Path, name: str, result: dict,
                              dpi=110, squeeze=False, sharey=True, layout="constrained")
     for ax, task in zip(axes[0], tasks, strict=True):
         arms = result["tasks"].get(task, {}).get("arms", {})
-        if BASELINE in arms:
-            dqn = arms[BASELINE]
+        dqn = arms.get(BASELINE, {})
+        if dqn.get("auc"):  # no band where dqn's AUC is 0: every ratio is undefined there
             ax.axvspan(dqn["auc_ci_low"] / dqn["auc"], dqn["auc_ci_high"] / dqn["auc"],
                        color="0.85", linewidth=0)
         ax.axvline(1.0, color="0.4", linewidth=1)
