@@ -13,11 +13,7 @@ D=pretrained/paper/dataset
 P=pretrained/paper-adv
 LOG=${LOG:-logs/paper-adv}
 mkdir -p "$LOG"
-timed() {  # timed NAME command...
-  local name=$1; shift
-  /usr/bin/time -v -o "$LOG/$name.time" "$@" 2>&1 | tail -n 3
-  grep -E 'Elapsed|Maximum resident' "$LOG/$name.time"
-}
+. "$(dirname "$0")/timed.sh"
 timed collect esc collect --domains 150 --samples-per-domain 1000000 --episode-length 100 \
   --workers 2 --out $D
 timed train-sf esc train-sf --dataset $D --vae pretrained/paper/vae --steps 100000 \
@@ -30,18 +26,5 @@ for task in put-near pickup-grey-box goal; do
       --out "$LOG/diagnose-$task-$tag"
   done
 done
-python - "$P" <<'EOF'
-# Drop this machine's absolute input paths, so lineage goes by relative path alone
-# (as examples/ship_pretrained.py does), then verify.
-import json, sys
-from pathlib import Path
-from esc_cli.base.verify import verify_one
-for kind in ("sf", "set"):
-    path = Path(sys.argv[1]) / kind / "manifest.json"
-    manifest = json.loads(path.read_text())
-    for ref in manifest["inputs"].values():
-        ref.pop("path", None)
-    path.write_text(json.dumps(manifest, indent=2) + "\n")
-    assert verify_one(path.parent).ok, f"{path.parent}: verify failed"
-EOF
+python examples/ship_pretrained.py --in-place $P/sf $P/set
 du -sh $P/*

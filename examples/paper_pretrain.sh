@@ -8,11 +8,7 @@ set -euo pipefail
 P=${1:-artifacts/pipeline-paper}
 LOG=${LOG:-logs/paper}
 mkdir -p "$LOG"
-timed() {  # timed NAME command...
-  local name=$1; shift
-  /usr/bin/time -v -o "$LOG/$name.time" "$@" 2>&1 | tail -n 3
-  grep -E 'Elapsed|Maximum resident' "$LOG/$name.time"
-}
+. "$(dirname "$0")/timed.sh"
 timed collect esc collect --domains 150 --samples-per-domain 1000000 --episode-length 100 \
   --workers 2 --out $P/dataset
 timed train-vae esc train-vae --dataset $P/dataset --steps 100000 --resume --out $P/vae
