@@ -15,6 +15,10 @@ The rule, written before the screen's rows landed:
 3. Where two taken rows set the same hyperparameter, the one with the higher mean AUC ratio
    over the tasks is taken. The taken changes are screened together (arms ``combined...``),
    then confirmed at 16 seeds beside `field` dqn and random.
+4. What is confirmed: the combination if it is harmful on no task; if it is harmful on one,
+   the taken change with the highest mean AUC ratio alone (each taken change is harmful
+   nowhere on its own). One taken change is confirmed as it is, with no combination; none
+   taken leaves `field` as it is.
 
 Also printed: the best row per task by AUC ratio, what a per-task choice would leave on the
 table (a secondary line, never the choice). Arms ``random``, ``dqn`` and ``combined...`` are
@@ -74,9 +78,27 @@ def choose(study: dict) -> dict:
             mean = sum(ratios) / len(ratios)
             if name not in taken or mean > taken[name][1]:
                 taken[name] = (row, mean)
+    combined = [r for r in rows if r.startswith(COMBINED)]
     return {"table": table, "taken": sorted(r for r, _ in taken.values()),
-            "unscreened": unscreened, "best": best,
-            "combined": [r for r in rows if r.startswith(COMBINED)]}
+            "unscreened": unscreened, "best": best, "combined": combined,
+            "confirm": to_confirm(tasks, sorted(taken.values(), key=lambda t: -t[1]), combined)}
+
+
+def to_confirm(tasks: dict, taken: list[tuple[str, float]], combined: list[str]) -> str:
+    """Step 4: the row to confirm at 16 seeds, or why there is none yet."""
+    if not taken:
+        return "none: no change is taken, field stays"
+    if len(taken) == 1:
+        return f"{taken[0][0]} (the one taken change)"
+    if not combined:
+        return "not yet: screen the taken changes combined (an arm named combined...)"
+    row = combined[0]
+    judged = [verdict(e["arms"][row]) for e in tasks.values() if row in e["arms"]]
+    if len(judged) < len(tasks):
+        return f"not yet: {row} is not screened on every task"
+    if "harmful" in judged:
+        return f"{taken[0][0]} ({row} is harmful on a task; the taken change of highest mean ratio)"
+    return f"{row} (the combination, harmful on no task)"
 
 
 def main() -> None:
@@ -106,6 +128,7 @@ def main() -> None:
                  f"{name}: {verdict(entry['arms'][row])} (final {entry['arms'][row]['vs_dqn']}, "
                  f"AUC {entry['arms'][row]['auc_vs_dqn']})" for name, entry in tasks.items()]
         print(f"combination `{row}`: " + "; ".join(cells))
+    print(f"confirm at 16 seeds: {result['confirm']}")
 
 
 if __name__ == "__main__":

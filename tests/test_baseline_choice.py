@@ -50,6 +50,32 @@ def test_the_rule_takes_changes_helpful_somewhere_and_harmful_nowhere(tmp_path):
             "b: late (AUC x1.60)") in out
     assert "combination `combined_tf10`: a: not run yet; b: helpful" in out
     assert "combined_tf10" not in out.split("taken:")[0]  # a combination is not a row
+    assert "confirm at 16 seeds: tf10 (the one taken change)" in out
+
+
+def two_taken(combined_final):
+    """tf4 (mean AUC x1.2) and t4k (x1.1) both taken; the combination's final on b given."""
+    ref = {"label": "dqn", "auc": 0.5}
+    rows = {"tf4": ("dqn[train_frequency=4]", 0.7, 0.5), "t4k": ("dqn[target=4000]", 0.5, 0.6)}
+    tasks = {}
+    for task, column in (("a", 1), ("b", 2)):
+        arms = {"dqn": ref, **{r: arm(label, ND, "ahead" if auc[column - 1] > 0.5 else ND,
+                                      auc[column - 1])
+                                for r, (label, *auc) in rows.items()}}
+        if combined_final is not None:
+            arms["combined"] = arm("dqn[both]", combined_final if task == "b" else ND, ND, 0.55)
+        tasks[task] = {"arms": arms, "missing": []}
+    return {"tasks": tasks}
+
+
+def test_the_rule_confirms_the_combination_unless_it_is_harmful(tmp_path):
+    out = run_rule(tmp_path, two_taken(None)).stdout
+    assert "taken: t4k, tf4" in out
+    assert "confirm at 16 seeds: not yet: screen the taken changes combined" in out
+    out = run_rule(tmp_path, two_taken(ND)).stdout
+    assert "confirm at 16 seeds: combined (the combination, harmful on no task)" in out
+    out = run_rule(tmp_path, two_taken("behind")).stdout
+    assert "confirm at 16 seeds: tf4 (combined is harmful on a task;" in out
 
 
 def test_the_rule_refuses_a_file_that_is_not_a_report(tmp_path):
