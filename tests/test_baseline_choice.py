@@ -56,12 +56,12 @@ def test_the_rule_takes_changes_helpful_somewhere_and_harmful_nowhere(tmp_path):
 def two_taken(combined_final):
     """tf4 (mean AUC x1.2) and t4k (x1.1) both taken; the combination's final on b given."""
     ref = {"label": "dqn", "auc": 0.5}
-    rows = {"tf4": ("dqn[train_frequency=4]", 0.7, 0.5), "t4k": ("dqn[target=4000]", 0.5, 0.6)}
+    rows = {"tf4": ("dqn[train_frequency=4]", (0.7, 0.5)),
+            "t4k": ("dqn[target=4000]", (0.5, 0.6))}
     tasks = {}
-    for task, column in (("a", 1), ("b", 2)):
-        arms = {"dqn": ref, **{r: arm(label, ND, "ahead" if auc[column - 1] > 0.5 else ND,
-                                      auc[column - 1])
-                                for r, (label, *auc) in rows.items()}}
+    for i, task in enumerate(("a", "b")):
+        arms = {"dqn": ref, **{r: arm(label, ND, "ahead" if aucs[i] > 0.5 else ND, aucs[i])
+                               for r, (label, aucs) in rows.items()}}
         if combined_final is not None:
             arms["combined"] = arm("dqn[both]", combined_final if task == "b" else ND, ND, 0.55)
         tasks[task] = {"arms": arms, "missing": []}
