@@ -41,13 +41,20 @@ def verdict(arm: dict) -> str:
     return "harmful" if "behind" in both else "helpful" if "ahead" in both else "neither"
 
 
-def changed(study: dict, row: str) -> str:
-    """The hyperparameter a row sets, read from its label (``dqn[train_frequency=4]``)."""
+def sets(study: dict, row: str) -> list[str]:
+    """The hyperparameters a row sets, read from its label
+    (``dqn[train_frequency=4,hidden=128,128]`` -> train_frequency, hidden)."""
     for entry in study["tasks"].values():
         label = entry["arms"].get(row, {}).get("label", "")
         if "[" in label:
-            return label.split("[", 1)[1].rstrip("]").split("=", 1)[0]
-    return row
+            parts = label.split("[", 1)[1].rstrip("]").split(",")
+            return [part.split("=", 1)[0] for part in parts if "=" in part]
+    return [row]
+
+
+def changed(study: dict, row: str) -> str:
+    """The one hyperparameter a one-change row sets."""
+    return sets(study, row)[0]
 
 
 def choose(study: dict) -> dict:
@@ -79,9 +86,11 @@ def choose(study: dict) -> dict:
             if name not in taken or mean > taken[name][1]:
                 taken[name] = (row, mean)
     combined = [r for r in rows if r.startswith(COMBINED)]
+    # the combination: the combined... row that sets the taken changes, no more, no fewer
+    exact = [r for r in combined if sorted(sets(study, r)) == sorted(taken)]
     return {"table": table, "taken": sorted(r for r, _ in taken.values()),
             "unscreened": unscreened, "best": best, "combined": combined,
-            "confirm": to_confirm(tasks, sorted(taken.values(), key=lambda t: -t[1]), combined)}
+            "confirm": to_confirm(tasks, sorted(taken.values(), key=lambda t: -t[1]), exact)}
 
 
 def to_confirm(tasks: dict, taken: list[tuple[str, float]], combined: list[str]) -> str:

@@ -57,13 +57,18 @@ def two_taken(combined_final):
     """tf4 (mean AUC x1.2) and t4k (x1.1) both taken; the combination's final on b given."""
     ref = {"label": "dqn", "auc": 0.5}
     rows = {"tf4": ("dqn[train_frequency=4]", (0.7, 0.5)),
-            "t4k": ("dqn[target=4000]", (0.5, 0.6))}
+            "t4k": ("dqn[target=4000]", (0.5, 0.6)),
+            "lr": ("dqn[learning_rate=0.001]", (0.5, 0.4))}  # harmful on b: not taken
     tasks = {}
     for i, task in enumerate(("a", "b")):
         arms = {"dqn": ref, **{r: arm(label, ND, "ahead" if aucs[i] > 0.5 else ND, aucs[i])
                                for r, (label, aucs) in rows.items()}}
         if combined_final is not None:
-            arms["combined"] = arm("dqn[both]", combined_final if task == "b" else ND, ND, 0.55)
+            arms["combined"] = arm("dqn[train_frequency=4,target=4000]",
+                                   combined_final if task == "b" else ND, ND, 0.55)
+        # a combined... row with an untaken change too: printed, never the combination
+        arms["combined-with-lr"] = arm("dqn[train_frequency=4,target=4000,learning_rate=0.001]",
+                                       "ahead", "ahead", 0.9)
         tasks[task] = {"arms": arms, "missing": []}
     return {"tasks": tasks}
 
@@ -76,6 +81,7 @@ def test_the_rule_confirms_the_combination_unless_it_is_harmful(tmp_path):
     assert "confirm at 16 seeds: combined (the combination, harmful on no task)" in out
     out = run_rule(tmp_path, two_taken("behind")).stdout
     assert "confirm at 16 seeds: tf4 (combined is harmful on a task;" in out
+    assert "combination `combined-with-lr`: a: helpful" in out  # shown, not confirmed
 
 
 def test_the_rule_refuses_a_file_that_is_not_a_report(tmp_path):
