@@ -389,6 +389,21 @@ def test_protocol_field_is_its_options_given_one_by_one(tmp_path):
     assert c["config"]["hyper"]["double"] is True
 
 
+def test_protocol_tuned_is_field_plus_the_baseline_screens_changes(tmp_path):
+    cli = CliRunner()
+    named = cli.invoke(app, [*BASE, "--protocol", "tuned", "--out", str(tmp_path / "a")])
+    spelled = cli.invoke(app, [*BASE, "--protocol", "field", "--hp", "train_frequency=4",
+                               "--hp", "target_network_frequency=4000",
+                               "--out", str(tmp_path / "b")])
+    assert named.exit_code == 0 and spelled.exit_code == 0, named.output
+    a = json.loads((tmp_path / "a/manifest.json").read_text())
+    b = json.loads((tmp_path / "b/manifest.json").read_text())
+    assert a["id"] == b["id"] and a["runtime"]["protocol"] == "tuned"
+    hyper = a["config"]["hyper"]
+    assert (hyper["n_step"], hyper["double"], hyper["train_frequency"],
+            hyper["target_network_frequency"]) == (3, True, 4, 4000)
+
+
 def test_random_with_a_set_says_it_ignores_it(tmp_path, tiny_set):
     result = CliRunner().invoke(app, ["finetune", "--task", "pickup-grey-box", "--method",
                                       "random", "--set", str(tiny_set.path), "--steps", "100",

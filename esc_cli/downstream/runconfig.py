@@ -58,8 +58,9 @@ class FinetuneConfig:
     # the --protocol name the options were expanded from: recorded in the manifest's
     # runtime, not in the config (the id follows the values, not the name)
     protocol: str | None = option(
-        None, "A named protocol (paper, field: docs/protocol/) for the evaluation epsilon and "
-              "the DQN options; --hp and --eval-epsilon given explicitly win. Default: field.",
+        None, "A named protocol (paper, field, tuned: docs/protocol/) for the evaluation "
+              "epsilon and the DQN options; --hp and --eval-epsilon given explicitly win. "
+              "Default: field.",
         show_default=False)
 
     @property
