@@ -393,15 +393,14 @@ def test_protocol_tuned_is_field_plus_the_baseline_screens_changes(tmp_path):
     cli = CliRunner()
     named = cli.invoke(app, [*BASE, "--protocol", "tuned", "--out", str(tmp_path / "a")])
     spelled = cli.invoke(app, [*BASE, "--protocol", "field", "--hp", "train_frequency=4",
-                               "--hp", "target_network_frequency=4000",
                                "--out", str(tmp_path / "b")])
     assert named.exit_code == 0 and spelled.exit_code == 0, named.output
     a = json.loads((tmp_path / "a/manifest.json").read_text())
     b = json.loads((tmp_path / "b/manifest.json").read_text())
     assert a["id"] == b["id"] and a["runtime"]["protocol"] == "tuned"
     hyper = a["config"]["hyper"]
-    assert (hyper["n_step"], hyper["double"], hyper["train_frequency"],
-            hyper["target_network_frequency"]) == (3, True, 4, 4000)
+    assert (hyper["n_step"], hyper["double"], hyper["train_frequency"]) == (3, True, 4)
+    assert "target_network_frequency" not in hyper  # at its default
 
 
 def test_random_with_a_set_says_it_ignores_it(tmp_path, tiny_set):

@@ -10,9 +10,8 @@ the protocol's value. ``random`` takes only the evaluation part (it has no netwo
 ``paper`` is the first protocol: greedy, one-step, MSE, raw views. ``field`` is the
 one the protocol screen chose on dqn (docs/protocol/README.md): scored at epsilon 0.05, as
 Nature DQN and CleanRL evaluate, with 3-step returns and Double DQN; the rest as ``paper``.
-``tuned`` is ``field`` with the changes the baseline screen chose on dqn alone, one config
-for all three tasks (docs/protocol/baseline.md): an update every 4th step and target copies
-every 4,000 steps.
+``tuned`` is ``field`` with the change the baseline screen chose on dqn alone, one config
+for all three tasks (docs/protocol/baseline.md): an update every 4th step, not every 2nd.
 """
 
 from __future__ import annotations
@@ -34,8 +33,8 @@ class Protocol:
 PAPER_HYPER = {"n_step": 1, "double": False, "loss": "mse", "max_grad_norm": 0.0,
                "obs_encoding": "raw", "learning_starts": 1000}
 FIELD_HYPER = {**PAPER_HYPER, "n_step": 3, "double": True}
-TUNED_CHANGES = {"train_frequency": 4, "target_network_frequency": 4000}  # the baseline
-# screen's combination (studies/baseline-screen.toml, examples/baseline_choice.py)
+TUNED_CHANGES = {"train_frequency": 4}  # the baseline screen's choice (rule step 4: the
+# combination with target4000 is harmful on put-near; studies/baseline-screen.toml)
 PROTOCOLS = {
     "paper": Protocol("paper", (0.0,), PAPER_HYPER,
                       "the first protocol: greedy evaluation, 1-step MSE on raw views"),
@@ -44,7 +43,7 @@ PROTOCOLS = {
                       "Double DQN"),
     "tuned": Protocol("tuned", (0.05,), {**FIELD_HYPER, **TUNED_CHANGES},
                       "field plus the baseline screen's choice on dqn: an update every 4th "
-                      "step, target copies every 4,000 steps"),
+                      "step"),
 }
 
 
