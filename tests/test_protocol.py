@@ -400,7 +400,7 @@ def test_protocol_tuned_is_field_plus_the_baseline_screens_changes(tmp_path):
     assert a["id"] == b["id"] and a["runtime"]["protocol"] == "tuned"
     hyper = a["config"]["hyper"]
     assert (hyper["n_step"], hyper["double"], hyper["train_frequency"]) == (3, True, 4)
-    assert "target_network_frequency" not in hyper  # at its default
+    assert hyper["target_network_frequency"] == 1000  # field's, unchanged
 
 
 def test_random_with_a_set_says_it_ignores_it(tmp_path, tiny_set):
