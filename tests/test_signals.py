@@ -11,11 +11,14 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
+from esc_cli.base import stopping
 from esc_cli.base.artifacts import open_artifact
 from esc_cli.base.verify import verify_one
+from esc_cli.base.writer import ArtifactWriter
 
 ESC = [sys.executable, "-m", "esc_cli"]
 
@@ -152,3 +155,24 @@ def test_sigterm_to_a_ray_finetune_ends_its_tasks_and_ray_and_resume_finishes(tm
     done = subprocess.run([*command, "--resume"], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert open_artifact(out).metrics["retries"] == 0
+
+
+def test_a_stop_whose_exception_was_lost_still_stops_the_commit(tmp_path, monkeypatch):
+    # a SIGTERM that lands where Python ignores exceptions (logging's fork hook) sets the
+    # flag but raises nowhere: the commit raises it again and leaves the partial to resume
+    writer = ArtifactWriter("set", {"k": 1}, out=tmp_path / "set")
+    writer.begin()
+    monkeypatch.setattr(stopping, "_RECEIVED", signal.SIGTERM)
+    with pytest.raises(stopping.Stopped):
+        writer.commit()
+    assert writer.partial.is_dir() and not (tmp_path / "set").exists()
+    assert stopping.exit_code(stopping.Stopped(signal.SIGTERM)) == 143
+
+
+def test_a_lost_stop_is_quiet_and_other_unraisables_are_not():
+    seen = []
+    hook = stopping._quiet_lost_stop(seen.append)
+    hook(SimpleNamespace(exc_value=stopping.Stopped(signal.SIGTERM)))
+    other = SimpleNamespace(exc_value=ValueError("x"))
+    hook(other)
+    assert seen == [other]

@@ -14,6 +14,7 @@ it), and a terminal's Ctrl-C, which reaches the whole process group, is left to 
 from __future__ import annotations
 
 import signal
+import sys
 
 
 class Stopped(KeyboardInterrupt):
@@ -36,6 +37,21 @@ def _raise(signum, frame) -> None:
     raise Stopped(signum)
 
 
+def check() -> None:
+    """Raise :class:`Stopped` again if a signal came and its exception was lost: a signal
+    that lands in code whose exceptions Python ignores (a finalizer, logging's fork hook)
+    would otherwise let the stage run on and finish. Loops and commits call this."""
+    if _RECEIVED is not None:
+        raise Stopped(_RECEIVED)
+
+
+def _quiet_lost_stop(hook):
+    def unraisable(info) -> None:  # the lost Stopped is raised again by check(): no noise
+        if not isinstance(info.exc_value, Stopped):
+            hook(info)
+    return unraisable
+
+
 _INSTALLED = False
 
 
@@ -44,6 +60,8 @@ def install() -> None:
     global _INSTALLED
     signal.signal(signal.SIGTERM, _raise)
     signal.signal(signal.SIGINT, _raise)
+    if not _INSTALLED:
+        sys.unraisablehook = _quiet_lost_stop(sys.unraisablehook)
     _INSTALLED = True
 
 

@@ -20,7 +20,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from esc_cli import __version__
-from esc_cli.base import writelock
+from esc_cli.base import stopping, writelock
 from esc_cli.base.artifacts import (
     COMMAND_ENV,
     MANIFEST,
@@ -169,6 +169,7 @@ class ArtifactWriter:
 
     def commit(self) -> Artifact:
         """Write the manifest last and rename the partial directory into place."""
+        stopping.check()  # a stop whose exception was lost leaves the partial to resume
         for name in (PARTIAL_MARK, writelock.LOCK_NAME):  # held on until the rename
             (self.partial / name).unlink(missing_ok=True)
         manifest = self.manifest()

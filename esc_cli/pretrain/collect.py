@@ -189,6 +189,7 @@ def _run_pool(specs, config, todo, workers, write, done, partial, advance) -> No
                 if not any(p.is_alive() for p in procs):
                     raise EscError("collect: a worker process died; rerun to resume") from None
                 continue
+            stopping.check()
             if start is None:
                 remaining.discard(d)
                 done.add(d)
