@@ -79,6 +79,23 @@ def test_finetune_runs_from_the_shipped_set_in_a_moved_checkout(tmp_path, scale,
         assert run.inputs["set"]["id"] == set_art.id
 
 
+def test_the_fixed_adversary_set_ships_beside_paper_and_runs_from_a_moved_checkout(tmp_path):
+    """pretrained/paper-adv/ holds its own sf and set only: its vae is paper/'s, found by
+    relative path from a moved checkout, as is the (absent) dataset."""
+    root = PRETRAINED / "paper-adv"
+    for kind in ("sf", "set"):
+        assert verify_one(root / kind).ok, kind
+    assert sum(f.stat().st_size for f in shipped_files(root)) < 20 * 2**20
+    elsewhere = tmp_path / "elsewhere" / "pretrained"
+    copy_shipped("paper", elsewhere / "paper")
+    for kind in ("sf", "set"):
+        shutil.copytree(root / kind, elsewhere / "paper-adv" / kind)
+    result = finetune(elsewhere / "paper-adv" / "set", tmp_path / "run")
+    assert result.exit_code == 0, result.output
+    run = open_artifact(tmp_path / "run", kind="run")
+    assert run.inputs["set"]["id"] == open_artifact(root / "set", kind="set").id
+
+
 @pytest.mark.parametrize("scale", SHIPPED)
 def test_er_without_the_dataset_names_it_and_how_to_rebuild(tmp_path, scale):
     clone = copy_shipped(scale, tmp_path / "pretrained" / scale)
