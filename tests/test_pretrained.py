@@ -82,13 +82,13 @@ def test_finetune_runs_from_the_shipped_set_in_a_moved_checkout(tmp_path, scale,
 def test_the_fixed_adversary_set_ships_beside_paper_and_runs_from_a_moved_checkout(tmp_path):
     """pretrained/paper-adv/ holds its own sf and set only: its vae is paper/'s, found by
     relative path from a moved checkout, as is the (absent) dataset."""
-    root = PRETRAINED / "paper-adv"
-    for kind in ("sf", "set"):
+    root, own = PRETRAINED / "paper-adv", ("sf", "set")
+    for kind in own:
         assert verify_one(root / kind).ok, kind
     assert sum(f.stat().st_size for f in shipped_files(root)) < 20 * 2**20
     elsewhere = tmp_path / "elsewhere" / "pretrained"
     copy_shipped("paper", elsewhere / "paper")
-    for kind in ("sf", "set"):
+    for kind in own:
         shutil.copytree(root / kind, elsewhere / "paper-adv" / kind)
     result = finetune(elsewhere / "paper-adv" / "set", tmp_path / "run")
     assert result.exit_code == 0, result.output
