@@ -12,6 +12,7 @@ pieces already trained where they ship (their relative paths are right as they s
 
 import argparse
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -34,7 +35,13 @@ def drop_input_paths(piece: Path) -> None:
     """Drop this machine's absolute input paths from the piece's manifest, then verify it."""
     manifest_path = piece / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
-    for ref in manifest["inputs"].values():
+    checkout = Path.cwd().absolute()
+    for name, ref in manifest["inputs"].items():
+        found = Path(os.path.normpath(piece.absolute() / ref["relpath"]))
+        if not found.is_relative_to(checkout):  # without its path, no checkout would find it
+            raise SystemExit(f"{piece}: its {name}'s relative path {ref['relpath']} leaves "
+                             f"{checkout}; put the {name} (or a link to it) inside the "
+                             "checkout, and rebuild or set the relpath by hand")
         ref.pop("path", None)
     manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
     if not verify_one(piece).ok:

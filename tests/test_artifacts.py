@@ -159,6 +159,26 @@ def test_lineage_survives_a_change_of_working_directory(tmp_path, monkeypatch):
     assert vae.input_artifact("dataset").id == dataset.id
 
 
+
+def test_an_input_through_a_symlink_keeps_the_links_relative_path(tmp_path):
+    """A checkout whose pretrained/paper/dataset links to a disk elsewhere: the vae records
+    the link's path, so a copy whose link points at another disk still finds its dataset."""
+    _, dataset = make(tmp_path / "disk", "dataset")
+    tree = tmp_path / "tree"
+    tree.mkdir()
+    (tree / "dataset").symlink_to(dataset.path)
+    _, vae = make(tree, "vae", kind="vae", inputs={"dataset": open_artifact(tree / "dataset")})
+    ref = vae.manifest["inputs"]["dataset"]
+    assert ref["relpath"] == "../dataset"
+    assert Path(ref["path"]) == dataset.path.resolve()
+    manifest = json.loads((vae.path / "manifest.json").read_text())
+    del manifest["inputs"]["dataset"]["path"]  # as shipped: no machine's absolute path
+    (vae.path / "manifest.json").write_text(json.dumps(manifest))
+    (tmp_path / "disk").rename(tmp_path / "other-disk")
+    (tree / "dataset").unlink()
+    (tree / "dataset").symlink_to(tmp_path / "other-disk" / "dataset")
+    assert open_artifact(vae.path).input_artifact("dataset").id == dataset.id
+
 # -- lineage that survives a move --------------------------------------------------------------
 @pytest.fixture(scope="module")
 def chain_root(tmp_path_factory):

@@ -40,3 +40,23 @@ def test_ship_pretrained_names_what_is_missing(tmp_path):
     assert done.returncode == 2
     assert "no complete vae, sf, set" in done.stderr
     assert not (tmp_path / "pretrained").exists()
+
+
+def test_ship_pretrained_refuses_an_input_outside_the_checkout(tmp_path):
+    from esc_cli.base.writer import ArtifactWriter
+
+    script = EXAMPLES[[p.name for p in EXAMPLES].index("ship_pretrained.py")]
+    made = {}
+    for kind, out, inputs in (("dataset", tmp_path / "disk" / "dataset", {}),
+                              ("vae", tmp_path / "checkout" / "pretrained" / "x" / "vae",
+                               {"dataset": "dataset"})):
+        writer = ArtifactWriter(kind, {"x": 1}, out=out,
+                                inputs={k: made[v] for k, v in inputs.items()})
+        writer.begin()
+        made[kind] = writer.commit()
+    before = (made["vae"].path / "manifest.json").read_text()
+    done = subprocess.run([sys.executable, str(script), "--in-place", "pretrained/x/vae"],
+                          capture_output=True, text=True, cwd=tmp_path / "checkout")
+    assert done.returncode == 1
+    assert "dataset's relative path ../../../../disk/dataset leaves" in done.stderr
+    assert (made["vae"].path / "manifest.json").read_text() == before  # nothing half-written

@@ -38,6 +38,13 @@ from esc_cli.base.artifacts import (
 from esc_cli.base.machine import machine
 
 
+def lexical_relpath(target: Path, start: Path) -> str:
+    """``target`` relative to ``start`` as written, symlinks kept: an input reached through a
+    link (``pretrained/paper/dataset`` -> a disk elsewhere) is found again through the same
+    link in a moved or cloned tree (lineage_paths joins it the same way, without resolving)."""
+    return os.path.relpath(os.path.abspath(target), os.path.abspath(start))
+
+
 @dataclass
 class ArtifactWriter:
     """Writes one artifact atomically.
@@ -158,7 +165,7 @@ class ArtifactWriter:
             "runtime": {**machine(), **self.runtime},
             "inputs": {
                 k: {"path": str(a.path.resolve()), "id": a.id,
-                    "relpath": os.path.relpath(a.path.resolve(), self.out.resolve())}
+                    "relpath": lexical_relpath(a.path, self.out)}
                 for k, a in sorted(self.inputs.items())
             },
             "metrics": self.metrics,
