@@ -79,6 +79,27 @@ def test_v_role_none_is_discount_shrinkage():
     assert torch.allclose(got, expect)
 
 
+
+def test_v_role_none_never_reads_the_set(tiny_dataset, tiny_set, tmp_path):
+    """The control on another set (another sf, the same vae) learns the same Q bit for bit:
+    so its run on the fixed-adversary set is its run on the shipped set, the id aside."""
+    from esc_cli.pretrain.embodied_set import BuildSetConfig, build_set
+    from esc_cli.pretrain.sf import SFConfig, train_sf
+
+    vae = tiny_set.input_artifact("sf").input_artifact("vae")
+    sf, _ = train_sf(SFConfig(steps=10, batch_size=32, hidden=16, head_hidden=8, seed=7,
+                              eval_per_domain=20), tiny_dataset.path, vae.path,
+                     out=tmp_path / "sf", quiet=True, threads=1)
+    other, _ = build_set(BuildSetConfig(k=5, max_iter=3), tiny_dataset.path, sf.path,
+                         out=tmp_path / "set", quiet=True)
+    control = {"q_target_mix": 0.5, "q_target_mix_steps": 200, "v_role": "none"}
+    runs = [ft.finetune(small("dqn-embodied", 2, hyper=control), set_path, out=tmp_path / name,
+                        quiet=True, tensorboard=False)[0]
+            for name, set_path in (("shipped", tiny_set.path), ("other", other.path))]
+    assert runs[0].id != runs[1].id  # the set is in the id
+    assert rows_of(runs[0].path / "curves.csv") == rows_of(runs[1].path / "curves.csv")
+    assert runs[0].metrics["final_q_loss"] == runs[1].metrics["final_q_loss"]
+
 # -- shaping -----------------------------------------------------------------------------
 def test_shaping_terms_telescope_over_a_terminated_episode():
     """sum_t gamma^t F_t over an episode that terminates equals -Phi(x_0)."""
