@@ -102,7 +102,7 @@ def main() -> None:
     if result["unscreened"]:
         print("not screened on every task yet: " + ", ".join(result["unscreened"]))
     print("to the 16-seed verdict: " + (", ".join(result["taken"]) or "none")
-          + (f" (with controls: {', '.join(result['verdict_arms'])})" if result["taken"] else ""))
+          + (f" (its runs, controls included: {', '.join(result['verdict_arms'])})" if result["taken"] else ""))
 
 
 if __name__ == "__main__":

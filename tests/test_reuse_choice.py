@@ -44,7 +44,7 @@ def test_reuses_behind_dqn_nowhere_go_to_the_verdict_with_their_controls(tmp_pat
     out = result.stdout
     # fb: behind nowhere -> taken with its control (which is itself behind on b: it goes too);
     # vc-fb: behind on a's final; rlpd: not screened on b; controls are never reuses.
-    assert "to the 16-seed verdict: fb (with controls: fb, fb-untrained)\n" in out
+    assert "to the 16-seed verdict: fb (its runs, controls included: fb, fb-untrained)\n" in out
     # e3b-vae is behind on a and not screened on b: out at once
     assert "behind dqn on a task: e3b-vae, vc-fb\n" in out
     assert "not screened on every task yet: rlpd\n" in out
