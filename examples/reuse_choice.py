@@ -101,8 +101,9 @@ def main() -> None:
     print("behind dqn on a task: " + (", ".join(result["behind"]) or "none"))
     if result["unscreened"]:
         print("not screened on every task yet: " + ", ".join(result["unscreened"]))
+    runs = f" (its runs, controls included: {', '.join(result['verdict_arms'])})"
     print("to the 16-seed verdict: " + (", ".join(result["taken"]) or "none")
-          + (f" (its runs, controls included: {', '.join(result['verdict_arms'])})" if result["taken"] else ""))
+          + (runs if result["taken"] else ""))
 
 
 if __name__ == "__main__":
