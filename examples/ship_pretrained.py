@@ -12,10 +12,10 @@ pieces already trained where they ship (their relative paths are right as they s
 
 import argparse
 import json
-import os
 import shutil
 from pathlib import Path
 
+from esc_cli.base.artifacts import relpath_target
 from esc_cli.base.verify import verify_one
 
 KINDS = ("vae", "sf", "set")
@@ -37,8 +37,8 @@ def drop_input_paths(piece: Path) -> None:
     manifest = json.loads(manifest_path.read_text())
     checkout = Path.cwd().absolute()
     for name, ref in manifest["inputs"].items():
-        found = Path(os.path.normpath(piece.absolute() / ref["relpath"]))
-        if not found.is_relative_to(checkout):  # without its path, no checkout would find it
+        # without its path, no checkout would find an input whose relpath leads out of it
+        if not relpath_target(piece, ref["relpath"]).is_relative_to(checkout):
             raise SystemExit(f"{piece}: its {name}'s relative path {ref['relpath']} leaves "
                              f"{checkout}; put the {name} (or a link to it) inside the "
                              "checkout, and rebuild or set the relpath by hand")

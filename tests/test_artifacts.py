@@ -159,7 +159,6 @@ def test_lineage_survives_a_change_of_working_directory(tmp_path, monkeypatch):
     assert vae.input_artifact("dataset").id == dataset.id
 
 
-
 def test_an_input_through_a_symlink_keeps_the_links_relative_path(tmp_path):
     """A checkout whose pretrained/paper/dataset links to a disk elsewhere: the vae records
     the link's path, so a copy whose link points at another disk still finds its dataset."""
@@ -178,6 +177,7 @@ def test_an_input_through_a_symlink_keeps_the_links_relative_path(tmp_path):
     (tree / "dataset").unlink()
     (tree / "dataset").symlink_to(tmp_path / "other-disk" / "dataset")
     assert open_artifact(vae.path).input_artifact("dataset").id == dataset.id
+
 
 # -- lineage that survives a move --------------------------------------------------------------
 @pytest.fixture(scope="module")

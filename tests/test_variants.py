@@ -79,7 +79,6 @@ def test_v_role_none_is_discount_shrinkage():
     assert torch.allclose(got, expect)
 
 
-
 def test_v_role_none_never_reads_the_set(tiny_dataset, tiny_set, tmp_path):
     """The control on another set (another sf, the same vae) learns the same Q bit for bit:
     so its run on the fixed-adversary set is its run on the shipped set, the id aside."""
@@ -99,6 +98,7 @@ def test_v_role_none_never_reads_the_set(tiny_dataset, tiny_set, tmp_path):
     assert runs[0].id != runs[1].id  # the set is in the id
     assert rows_of(runs[0].path / "curves.csv") == rows_of(runs[1].path / "curves.csv")
     assert runs[0].metrics["final_q_loss"] == runs[1].metrics["final_q_loss"]
+
 
 # -- shaping -----------------------------------------------------------------------------
 def test_shaping_terms_telescope_over_a_terminated_episode():

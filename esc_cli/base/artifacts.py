@@ -152,12 +152,17 @@ class Artifact:
         )
 
 
+def relpath_target(artifact_path: Path, relpath: str) -> Path:
+    """Where ``relpath`` leads from the artifact, joined as written (symlinks kept)."""
+    return Path(os.path.normpath(Path(artifact_path).absolute() / relpath))
+
+
 def lineage_paths(artifact_path: Path, ref: dict) -> list[Path]:
     """Where an input may be: its path relative to the artifact (so a moved or cloned tree
     keeps its lineage), then the absolute path recorded when it was made."""
     paths = []
     if ref.get("relpath"):
-        paths.append(Path(os.path.normpath(Path(artifact_path).absolute() / ref["relpath"])))
+        paths.append(relpath_target(artifact_path, ref["relpath"]))
     if ref.get("path"):  # shipped pieces (pretrained/) record no machine's absolute path
         paths.append(Path(ref["path"]))
     return list(dict.fromkeys(paths))
