@@ -199,6 +199,30 @@ def test_the_study_ids_are_finetunes_ids(tiny_set, tiny_fb, tmp_path):
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 
 
+def test_an_arm_with_a_set_of_its_own_reads_it_and_keeps_its_id(tiny_set, tiny_dataset,
+                                                                 tmp_path):
+    """An arm's ``set`` wins over the study's for its runs alone: its id and set path are
+    those finetune gives on that set, the other arms keep the study's."""
+    from esc_cli.pretrain.embodied_set import BuildSetConfig, build_set
+
+    other, _ = build_set(BuildSetConfig(k=6, max_iter=5), tiny_dataset.path,
+                         tiny_set.input_artifact("sf").path, out=tmp_path / "other", quiet=True)
+    file = write_study(tmp_path / "study", smoke_study(tiny_set.path, extra=(
+        '[arms.none]\nmethod = "dqn-embodied"\nhp = { v_role = "none" }\n'
+        f'set = "{other.path}"')))
+    cells = {cell.arm: cell for cell in load_study(file).cells}
+    assert cells["none"].set_path == other.path
+    assert cells["dqn-embodied"].set_path == tiny_set.path
+    for cell in cells.values():
+        *_, writer = prepare_run(cell.config, cell.set_path, tmp_path / "x", False, {})
+        assert writer.id == cell.id, cell.arm
+    on_study_set = load_study(write_study(tmp_path / "plain", file.read_text().replace(
+        f'set = "{other.path}"', "")))
+    assert {c.arm: c.id for c in on_study_set.cells}["none"] != cells["none"].id
+    assert input_ids("dqn-embodied", other)["set"] == other.id != tiny_set.id
+    assert not (tmp_path / "x").exists()
+
+
 # -- a smoke study: run, SIGTERM, resume ---------------------------------------------------------
 def test_a_study_stopped_by_sigterm_resumes_and_keeps_its_runs(tiny_set, tmp_path, reference):
     file = write_study(tmp_path, smoke_study(tiny_set.path))
@@ -367,6 +391,9 @@ BAD = {
     "an arm its own control": ('[arms.dqn]\nmethod = "dqn"', '[arms.dqn]\nmethod = "dqn"\n'
                                'control = ["dqn"]', "arms.dqn.control: 'dqn': not another arm",
                                None),
+    "an arm's set that does not exist": ('[arms.dqn]\nmethod = "dqn"', '[arms.dqn]\nmethod '
+                                         '= "dqn"\nset = "no-set"', "arms.dqn.set: ",
+                                         "no such directory"),
     "a control that is not a name": ('[arms.dqn]\nmethod = "dqn"', '[arms.dqn]\nmethod = '
                                      '"dqn"\ncontrol = 3', "arms.dqn.control: 3: expected an "
                                      "arm's name, or a list of them", None),

@@ -1,4 +1,4 @@
-"""The study file: one comparison (tasks × arms × seeds, one set, one protocol) in TOML.
+"""The study file: one comparison (tasks × arms × seeds, on a set, one protocol) in TOML.
 
     name = "paper-verdict"
     set = "../pretrained/paper/set"   # relative to the file
@@ -37,7 +37,9 @@ Keys (anything else is refused, named):
   ``room_size``, ``boxes``, ``max_episode_steps``, and the run options;
 - an arm (``[arms.NAME]``): ``method`` (required), ``tasks``, ``control`` (the arm, or list
   of arms, that removes what this arm adds: ``esc study report`` judges the arm against
-  each beside dqn), and the run options.
+  each beside dqn), ``set`` (the set this arm's runs read, relative to the file, in place
+  of the study's: a control that reads no set keeps another study's runs by id), and the
+  run options.
 
 Each (task, arm) resolves to the :class:`~esc_cli.downstream.finetune.FinetuneConfig` that
 ``esc finetune`` would build from the same options, and to its run id, read from the set's
@@ -208,14 +210,17 @@ def _load(file: Path, set_path: Path | None, dir: Path | None, tasks_override: d
         except EscError as err:
             raise fail(f"tasks.{task}", as_keys(str(err))) from None
     set_art = None if set_pending else _open_set(data, arms, root, set_path, fail)
-    cells = _cells(data, study_dir, set_art, set_pending, fail)
+    own_sets = {arm: _open_set_at(root / table["set"], f"arms.{arm}.set", fail)
+                for arm, table in arms.items() if "set" in table}
+    cells = _cells(data, study_dir, set_art, set_pending, fail, own_sets)
     return Study(file, name, study_dir, tuple(tasks), tuple(arms), cells,
                  data.get("reports", REPORTS_TEMPLATE), controls)
 
 
 def _cells(data: dict, study_dir: Path, set_art: Artifact | None, set_pending: bool,
-           fail) -> tuple[Cell, ...]:
-    """Every (task, arm) of the file, in its order, with its shards."""
+           fail, own_sets: dict[str, Artifact]) -> tuple[Cell, ...]:
+    """Every (task, arm) of the file, in its order, with its shards; an arm with a set of
+    its own (``own_sets``) reads that one."""
     tasks, arms, runs = data["tasks"], data["arms"], data.get("runs", RUNS_TEMPLATE)
     work = WORK_ROOT / data["name"]
     cells = []
@@ -225,11 +230,13 @@ def _cells(data: dict, study_dir: Path, set_art: Artifact | None, set_pending: b
             if task not in arm_table.get("tasks", tasks):
                 continue
             kept, work_dir = study_dir / runs.format(task=task, arm=arm), work / task / arm
-            whole = _cell(data, task, task_table, arm, arm_table, set_art, set_pending, fail)
+            arm_set = own_sets.get(arm, set_art)
+            pending = set_pending and arm not in own_sets
+            whole = _cell(data, task, task_table, arm, arm_table, arm_set, pending, fail)
             shards = tuple(
                 Cell(task, arm, *part, kept=kept / name, work=work_dir / name, part=name)
                 for name, part in _shards(data, task, task_table, arm, arm_table, whole[0],
-                                          set_art, set_pending, fail))
+                                          arm_set, pending, fail))
             cell = Cell(task, arm, *whole, kept=kept, work=work_dir, shards=shards)
             label = run_label(cell.run_config)
             if label in labels:
@@ -251,12 +258,17 @@ def _open_set(data: dict, arms: dict, root: Path, set_path: Path | None,
     if "set" not in data and set_path is None:
         raise fail("set", f"missing; arms.{needs[0]} ({arms[needs[0]]['method']}) needs a set "
                    "artifact (esc build-set): set = \"path/to/set\", relative to the file")
+    return _open_set_at(Path(set_path) if set_path is not None else root / data["set"],
+                        "set", fail)
+
+
+def _open_set_at(path: Path, where: str, fail) -> Artifact:
+    """The set at ``path``, its sf with it; a missing or damaged one fails at ``where``."""
     try:
-        set_art = open_artifact(Path(set_path) if set_path is not None else root / data["set"],
-                                kind="set")
+        set_art = open_artifact(path, kind="set")
         set_art.input_artifact("sf")
     except EscError as err:
-        raise fail("set", str(err)) from None
+        raise fail(where, str(err)) from None
     return set_art
 
 

@@ -41,7 +41,7 @@ TASK_OPTIONS = {"id": str, **_fields(TASK_FIELDS[1:])}
 TOP_KEYS = {"name": str, "set": str, "dir": str, "runs": str, "reports": str, "tasks": dict,
             "arms": dict, **RUN_OPTIONS}
 TASK_KEYS = {**TASK_OPTIONS, **RUN_OPTIONS}
-ARM_KEYS = {"method": str, "tasks": list, "control": "arms", **RUN_OPTIONS}
+ARM_KEYS = {"method": str, "tasks": list, "control": "arms", "set": str, **RUN_OPTIONS}
 # finetune's messages name its command-line flags; in a study they are keys
 FLAGS = re.compile(r"--(" + "|".join(flag_name(f).replace("_", "-")
                                      for f in option_fields(FinetuneConfig)) + r")\b")
