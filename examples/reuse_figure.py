@@ -8,7 +8,8 @@ per task, each reuse with its interval and its controls hollow just below it (as
 Ratios from two reports are on one scale only if their dqn is the same run: on every task the
 reports share, dqn's seeds, final success and AUC must agree, or the script says which
 reports differ and writes nothing. An arm name that two reports both hold is kept from
-each, suffixed with its study's name. ``--arms`` keeps only the arms
+each, suffixed with its study's name, unless its numbers are the same in both (the same
+runs, kept by id in each: a shared control), then once. ``--arms`` keeps only the arms
 named (their controls come with them); by default every arm but dqn and random.
 """
 
@@ -30,11 +31,10 @@ def merge(reports: list[dict], keep: set[str] | None) -> tuple[dict, dict]:
     tasks: dict[str, dict] = {}
     controls: dict[str, list[str]] = {}
     first_dqn: dict[str, tuple[str, dict]] = {}
-    holders: dict[str, set[str]] = {}
+    holders: dict[str, set[tuple]] = {}  # arm -> its distinct numbers over the reports
     for report in reports:
-        for entry in report["tasks"].values():
-            for arm in entry["arms"]:
-                holders.setdefault(arm, set()).add(report["study"])
+        for arm in {a for entry in report["tasks"].values() for a in entry["arms"]}:
+            holders.setdefault(arm, set()).add(numbers_of(report, arm))
     for report in reports:
         study = report["study"]
         for task, entry in report["tasks"].items():
@@ -59,6 +59,12 @@ def merge(reports: list[dict], keep: set[str] | None) -> tuple[dict, dict]:
                     if rename.get(control, control) not in found:
                         found.append(rename.get(control, control))
     return {"tasks": tasks}, {arm: tuple(c) for arm, c in controls.items()}
+
+
+def numbers_of(report: dict, arm: str) -> tuple:
+    """What tells an arm's runs in one report from another's: per task, SAME's values."""
+    return tuple(sorted((task, *(entry["arms"][arm].get(k) for k in SAME))
+                        for task, entry in report["tasks"].items() if arm in entry["arms"]))
 
 
 def read_report(path: Path) -> dict:

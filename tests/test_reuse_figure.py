@@ -54,6 +54,15 @@ def test_two_reports_on_one_dqn_merge_with_their_controls_and_clashing_names_suf
     assert sorted(kept["tasks"]["goal"]["arms"]) == ["dqn", "fb", "fb-untrained"]  # + control
 
 
+def test_a_control_both_reports_hold_with_the_same_numbers_is_kept_once():
+    a = report("verdict", DQN, mix=arm(1.1, "mix-none"), **{"mix-none": arm(1.2)})
+    b = report("adv", DQN, mix=arm(1.0, "mix-none"), **{"mix-none": arm(1.2)})
+    result, controls = module().merge([a, b], keep=None)
+    assert sorted(result["tasks"]["goal"]["arms"]) == ["dqn", "mix (adv)", "mix (verdict)",
+                                                      "mix-none"]
+    assert controls == {"mix (verdict)": ("mix-none",), "mix (adv)": ("mix-none",)}
+
+
 def test_the_figure_is_written(tmp_path):
     done = run(tmp_path, report("screen", DQN, fb=arm(0.4, "fb-untrained"),
                                 **{"fb-untrained": arm(0.3)}))
